@@ -1,0 +1,202 @@
+//! Serialising a [`ModelFile`] and replacing files atomically.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::Path;
+
+use safetensors::Dtype;
+use safetensors::tensor::TensorView;
+
+use crate::error::WriteError;
+use crate::read::{ModelFile, hex_sha256};
+use crate::schema::{ARCH_DIRAC_MLP, BEHAVIOR_PREFIX, CRITIC_PREFIX, FORMAT_NAME, keys};
+use crate::weights::Tensor;
+
+/// The conventional file name of a model version in a model directory.
+pub fn default_file_name(model_version: u64) -> String {
+    format!("model-v{model_version:08}.safetensors")
+}
+
+impl ModelFile {
+    /// Serialises to safetensors bytes, always at the current format version and with the
+    /// `sha256` of the data buffer in the metadata.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, WriteError> {
+        let tensors = self.named_tensors();
+        let mut meta = self.metadata()?;
+        // the data buffer does not depend on the metadata, so hash a first pass
+        let first = serialize(&tensors, meta.clone())?;
+        let data_start = 8 + header_len(&first)?;
+        meta.insert(keys::SHA256.into(), hex_sha256(&first[data_start..]));
+        serialize(&tensors, meta)
+    }
+
+    /// Serialises and writes to `path` with [`write_atomic`].
+    pub fn write_atomic(&self, path: impl AsRef<Path>) -> Result<(), WriteError> {
+        write_atomic(path.as_ref(), &self.to_bytes()?)
+    }
+
+    fn metadata(&self) -> Result<HashMap<String, String>, WriteError> {
+        let p = &self.policy;
+        let mut m = HashMap::new();
+        let mut put = |k: &str, v: String| m.insert(k.to_string(), v);
+        put(keys::FORMAT, FORMAT_NAME.into());
+        put(
+            keys::FORMAT_VERSION,
+            crate::schema::FORMAT_VERSION.to_string(),
+        );
+        put(keys::MODEL_VERSION, self.info.model_version.to_string());
+        put(keys::ARCH, ARCH_DIRAC_MLP.into());
+        put(keys::OBS_DIM, p.obs_dim().to_string());
+        put(keys::ACT_DIM, p.act_dim().to_string());
+        put(keys::HIDDEN, join(&p.hidden()));
+        put(keys::ACTIVATION, p.activation().to_string());
+        put(keys::OUTPUT_ACTIVATION, p.output_activation().to_string());
+        put(
+            keys::OBS_NORM,
+            if p.obs_norm().is_some() {
+                "tensors"
+            } else {
+                "none"
+            }
+            .into(),
+        );
+        let mut components = Vec::new();
+        if let Some(b) = &self.behavior {
+            let s = b.spec();
+            put(keys::BEHAVIOR_FOURIER, s.fourier.to_string());
+            put(keys::BEHAVIOR_COND, s.cond.to_string());
+            put(keys::BEHAVIOR_HIDDEN, s.hidden.to_string());
+            put(keys::BEHAVIOR_BLOCKS, s.blocks.to_string());
+            put(keys::BEHAVIOR_FF, s.ff.to_string());
+            components.push("behavior");
+        }
+        if let Some(c) = &self.critic {
+            put(keys::CRITIC_HIDDEN, c.spec().hidden.to_string());
+            put(keys::CRITIC_LAYERS, c.spec().layers.to_string());
+            components.push("critic");
+        }
+        if !components.is_empty() {
+            put(keys::COMPONENTS, components.join(","));
+        }
+        for (k, v) in [
+            (keys::CREATED_AT, &self.info.created_at),
+            (keys::DATASET, &self.info.dataset),
+            (keys::PROVENANCE, &self.info.provenance),
+        ] {
+            if let Some(v) = v {
+                put(k, v.clone());
+            }
+        }
+        for (k, v) in &self.info.extra {
+            if keys::RESERVED.contains(&k.as_str()) {
+                return Err(WriteError::Metadata {
+                    key: k.clone(),
+                    reason: "reserved by the schema; set it through the typed fields".into(),
+                });
+            }
+            m.insert(k.clone(), v.clone());
+        }
+        Ok(m)
+    }
+
+    fn named_tensors(&self) -> Vec<(String, Vec<usize>, Vec<u8>)> {
+        let mut out = Vec::new();
+        let mut push = |name: String, shape: Vec<usize>, data: &[f32]| {
+            out.push((name, shape, data.iter().flat_map(|v| v.to_le_bytes()).collect()));
+        };
+        for (i, l) in self.policy.layers().iter().enumerate() {
+            let (w, b) = crate::schema::policy_layer_names(i);
+            push(w, vec![l.out_dim, l.in_dim], &l.weight);
+            push(b, vec![l.out_dim], &l.bias);
+        }
+        if let Some(n) = self.policy.obs_norm() {
+            push("obs_mean".into(), vec![n.mean.len()], &n.mean);
+            push("obs_std".into(), vec![n.std.len()], &n.std);
+        }
+        let components: [(&str, Option<&std::collections::BTreeMap<String, Tensor>>); 2] = [
+            (BEHAVIOR_PREFIX, self.behavior.as_ref().map(|b| b.tensors())),
+            (CRITIC_PREFIX, self.critic.as_ref().map(|c| c.tensors())),
+        ];
+        for (prefix, tensors) in components {
+            for (name, t) in tensors.into_iter().flatten() {
+                push(format!("{prefix}{name}"), t.shape.clone(), &t.data);
+            }
+        }
+        out
+    }
+}
+
+fn join(widths: &[usize]) -> String {
+    widths
+        .iter()
+        .map(usize::to_string)
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+fn serialize(
+    tensors: &[(String, Vec<usize>, Vec<u8>)],
+    meta: HashMap<String, String>,
+) -> Result<Vec<u8>, WriteError> {
+    let views = tensors
+        .iter()
+        .map(|(name, shape, bytes)| {
+            TensorView::new(Dtype::F32, shape.clone(), bytes)
+                .map(|v| (name.as_str(), v))
+                .map_err(|e| WriteError::Serialize(format!("tensor `{name}`: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    safetensors::serialize(views, Some(meta)).map_err(|e| WriteError::Serialize(e.to_string()))
+}
+
+fn header_len(bytes: &[u8]) -> Result<usize, WriteError> {
+    let prefix: [u8; 8] = bytes
+        .get(..8)
+        .and_then(|p| p.try_into().ok())
+        .ok_or_else(|| WriteError::Serialize("serialised buffer shorter than 8 bytes".into()))?;
+    Ok(u64::from_le_bytes(prefix) as usize)
+}
+
+/// Replaces `path` with `bytes` so that a reader sees the old file or the new one, never a mix:
+/// a hidden temp file (`.NAME.XXXX.tmp`) in the same directory, written, set to mode 0644,
+/// fsynced, renamed over `path`, then the directory fsynced so the rename survives a crash.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| WriteError::Io { path: p, source }
+    };
+    let name = path.file_name().ok_or_else(|| WriteError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file path"),
+    })?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&format!(".{}.", name.to_string_lossy()))
+        .suffix(".tmp")
+        .tempfile_in(dir)
+        .map_err(io(dir))?;
+    tmp.write_all(bytes).map_err(io(tmp.path()))?;
+    set_mode_0644(tmp.as_file()).map_err(io(tmp.path()))?;
+    tmp.as_file().sync_all().map_err(io(tmp.path()))?;
+    tmp.persist(path).map_err(|e| WriteError::Io {
+        path: path.to_path_buf(),
+        source: e.error,
+    })?;
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(io(dir))
+}
+
+#[cfg(unix)]
+fn set_mode_0644(f: &std::fs::File) -> std::io::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    f.set_permissions(std::fs::Permissions::from_mode(0o644))
+}
+
+#[cfg(not(unix))]
+fn set_mode_0644(_: &std::fs::File) -> std::io::Result<()> {
+    Ok(())
+}
