@@ -30,7 +30,9 @@ pub enum ParseError {
         limit: u64,
     },
     /// The header length prefix points past the end of the buffer.
-    #[error("header length field claims {claimed} bytes but only {available} follow (truncated file?)")]
+    #[error(
+        "header length field claims {claimed} bytes but only {available} follow (truncated file?)"
+    )]
     HeaderTruncated {
         /// Claimed header length.
         claimed: u64,
@@ -147,7 +149,9 @@ pub enum WeightsError {
     #[error("the policy has no layers")]
     NoLayers,
     /// Consecutive layers do not chain.
-    #[error("tensor `{tensor}`: layer input {found} does not match the previous layer's output {expected}")]
+    #[error(
+        "tensor `{tensor}`: layer input {found} does not match the previous layer's output {expected}"
+    )]
     Chain {
         /// Tensor name of the offending weight.
         tensor: String,

@@ -92,7 +92,8 @@ impl ModelFile {
             SafeTensors::read_metadata(bytes).map_err(|e| ParseError::Container(e.to_string()))?;
         let raw = st_meta.metadata().as_ref().ok_or(ParseError::NoMetadata)?;
         let meta = Meta::parse(raw, limits)?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| ParseError::Container(e.to_string()))?;
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| ParseError::Container(e.to_string()))?;
 
         // canonical name -> view; `SRPO_policy.` is stripped so both spellings load
         let mut views = BTreeMap::new();
@@ -213,7 +214,8 @@ fn duplicate_top_level_key(header: &[u8]) -> Result<Option<String>, ParseError> 
         .deserialize_map(Keys)
         .map_err(|e| ParseError::HeaderJson(e.to_string()))?;
     // trailing spaces are how writers pad to 8 bytes; anything else is garbage
-    de.end().map_err(|e| ParseError::HeaderJson(e.to_string()))?;
+    de.end()
+        .map_err(|e| ParseError::HeaderJson(e.to_string()))?;
     Ok(dup)
 }
 
@@ -321,7 +323,11 @@ impl Meta {
             .map_err(|e| invalid(keys::MODEL_VERSION, v, format!("not a u64: {e}")))?;
         let arch = f.required(keys::ARCH)?;
         if arch != ARCH_DIRAC_MLP {
-            return Err(invalid(keys::ARCH, arch, format!("expected {ARCH_DIRAC_MLP:?}")));
+            return Err(invalid(
+                keys::ARCH,
+                arch,
+                format!("expected {ARCH_DIRAC_MLP:?}"),
+            ));
         }
         let obs_dim = f.dim(keys::OBS_DIM, f.required(keys::OBS_DIM)?)?;
         let act_dim = f.dim(keys::ACT_DIM, f.required(keys::ACT_DIM)?)?;
@@ -387,6 +393,24 @@ impl Meta {
                         format!("unknown or repeated component {c:?}"),
                     ));
                 }
+            }
+        }
+        // a component's hyperparameters without the component would be silently ignored
+        for (key, present) in [
+            (keys::BEHAVIOR_FOURIER, behavior.is_some()),
+            (keys::BEHAVIOR_COND, behavior.is_some()),
+            (keys::BEHAVIOR_HIDDEN, behavior.is_some()),
+            (keys::BEHAVIOR_BLOCKS, behavior.is_some()),
+            (keys::BEHAVIOR_FF, behavior.is_some()),
+            (keys::CRITIC_HIDDEN, critic.is_some()),
+            (keys::CRITIC_LAYERS, critic.is_some()),
+        ] {
+            if let Some(v) = f.optional(key).filter(|_| !present) {
+                return Err(invalid(
+                    key,
+                    v,
+                    "set, but `components` does not list its component",
+                ));
             }
         }
         if behavior.is_some_and(|b| b.blocks > limits.max_hidden_layers) {

@@ -294,5 +294,8 @@ impl CriticSpec {
 
 /// Tensor names of policy layer `i` (`net.{2i}.weight`, `net.{2i}.bias`).
 pub fn policy_layer_names(i: usize) -> (String, String) {
-    (format!("net.{}.weight", 2 * i), format!("net.{}.bias", 2 * i))
+    (
+        format!("net.{}.weight", 2 * i),
+        format!("net.{}.bias", 2 * i),
+    )
 }

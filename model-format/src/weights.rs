@@ -194,7 +194,9 @@ impl<S> ComponentWeights<S> {
             }
         }
         if let Some(extra) = tensors.keys().find(|k| !table.iter().any(|(n, _)| n == *k)) {
-            return Err(err(format!("tensor `{extra}` is not part of the component")));
+            return Err(err(format!(
+                "tensor `{extra}` is not part of the component"
+            )));
         }
         Ok(ComponentWeights { spec, tensors })
     }

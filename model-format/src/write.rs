@@ -27,7 +27,7 @@ impl ModelFile {
         let first = serialize(&tensors, meta.clone())?;
         let data_start = 8 + header_len(&first)?;
         meta.insert(keys::SHA256.into(), hex_sha256(&first[data_start..]));
-        serialize(&tensors, meta)
+        canonical_header(serialize(&tensors, meta)?)
     }
 
     /// Serialises and writes to `path` with [`write_atomic`].
@@ -102,7 +102,11 @@ impl ModelFile {
     fn named_tensors(&self) -> Vec<(String, Vec<usize>, Vec<u8>)> {
         let mut out = Vec::new();
         let mut push = |name: String, shape: Vec<usize>, data: &[f32]| {
-            out.push((name, shape, data.iter().flat_map(|v| v.to_le_bytes()).collect()));
+            out.push((
+                name,
+                shape,
+                data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ));
         };
         for (i, l) in self.policy.layers().iter().enumerate() {
             let (w, b) = crate::schema::policy_layer_names(i);
@@ -147,6 +151,36 @@ fn serialize(
         })
         .collect::<Result<Vec<_>, _>>()?;
     safetensors::serialize(views, Some(meta)).map_err(|e| WriteError::Serialize(e.to_string()))
+}
+
+/// Rewrites the header with sorted keys: safetensors writes the metadata map in hash order,
+/// and the same model should always give the same bytes.
+fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>, WriteError> {
+    let n = header_len(&bytes)?;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])
+        .map_err(|e| WriteError::Serialize(format!("re-reading the header: {e}")))?;
+    let mut text = serde_json::to_string(&sort_keys(header))
+        .map_err(|e| WriteError::Serialize(e.to_string()))?;
+    // the data buffer stays 8-byte aligned, as safetensors pads
+    while text.len() % 8 != 0 {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend((text.len() as u64).to_le_bytes());
+    out.extend(text.as_bytes());
+    out.extend(&bytes[8 + n..]);
+    Ok(out)
+}
+
+fn sort_keys(v: serde_json::Value) -> serde_json::Value {
+    match v {
+        serde_json::Value::Object(map) => {
+            let sorted: std::collections::BTreeMap<String, serde_json::Value> =
+                map.into_iter().map(|(k, v)| (k, sort_keys(v))).collect();
+            serde_json::Value::Object(sorted.into_iter().collect())
+        }
+        other => other,
+    }
 }
 
 fn header_len(bytes: &[u8]) -> Result<usize, WriteError> {

@@ -258,11 +258,15 @@ pub(crate) fn unpickle(data: &[u8]) -> Result<Value, String> {
 }
 
 fn top(stack: &[Value]) -> Result<&Value, String> {
-    stack.last().ok_or_else(|| "pickle stack underflow".to_string())
+    stack
+        .last()
+        .ok_or_else(|| "pickle stack underflow".to_string())
 }
 
 fn pop(stack: &mut Vec<Value>) -> Result<Value, String> {
-    stack.pop().ok_or_else(|| "pickle stack underflow".to_string())
+    stack
+        .pop()
+        .ok_or_else(|| "pickle stack underflow".to_string())
 }
 
 fn pop_mark(stack: &mut Vec<Value>, marks: &mut Vec<usize>) -> Result<Vec<Value>, String> {
@@ -276,14 +280,16 @@ fn pop_mark(stack: &mut Vec<Value>, marks: &mut Vec<usize>) -> Result<Vec<Value>
 fn persistent_load(pid: Value) -> Result<Value, String> {
     match pid {
         Value::Tuple(t) => match t.as_slice() {
-            [Value::Str(tag), Value::Global(module, kind), Value::Str(key), _location, _numel]
-                if tag == "storage" && module == "torch" =>
-            {
-                Ok(Value::Storage {
-                    kind: kind.clone(),
-                    key: key.clone(),
-                })
-            }
+            [
+                Value::Str(tag),
+                Value::Global(module, kind),
+                Value::Str(key),
+                _location,
+                _numel,
+            ] if tag == "storage" && module == "torch" => Ok(Value::Storage {
+                kind: kind.clone(),
+                key: key.clone(),
+            }),
             _ => Err(format!("unsupported persistent id {t:?}")),
         },
         other => Err(format!("unsupported persistent id {other:?}")),
@@ -313,15 +319,19 @@ fn reduce(callable: Value, args: Value) -> Result<Value, String> {
     match (module.as_str(), name.as_str()) {
         ("collections", "OrderedDict") if args.is_empty() => Ok(Value::Dict(Vec::new())),
         ("torch._utils", "_rebuild_tensor_v2") => match args.as_slice() {
-            [Value::Storage { kind, key }, Value::Int(offset), size, stride, ..] => {
-                Ok(Value::Tensor(TensorRef {
-                    kind: kind.clone(),
-                    key: key.clone(),
-                    offset: u64::try_from(*offset).map_err(|_| "negative storage offset")?,
-                    shape: ints(size, "tensor size")?,
-                    stride: ints(stride, "tensor stride")?,
-                }))
-            }
+            [
+                Value::Storage { kind, key },
+                Value::Int(offset),
+                size,
+                stride,
+                ..,
+            ] => Ok(Value::Tensor(TensorRef {
+                kind: kind.clone(),
+                key: key.clone(),
+                offset: u64::try_from(*offset).map_err(|_| "negative storage offset")?,
+                shape: ints(size, "tensor size")?,
+                stride: ints(stride, "tensor stride")?,
+            })),
             _ => Err("malformed _rebuild_tensor_v2 arguments".into()),
         },
         ("torch._utils", "_rebuild_parameter") => match args.into_iter().next() {

@@ -28,7 +28,11 @@ pub fn read_pth(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, Tensor>, I
         .collect();
     let pkl = match pkl_names.as_slice() {
         [one] => one.clone(),
-        [] => return Err(container("no `<name>/data.pkl` entry in the archive".into())),
+        [] => {
+            return Err(container(
+                "no `<name>/data.pkl` entry in the archive".into(),
+            ));
+        }
         _ => return Err(container("more than one `data.pkl` in the archive".into())),
     };
     let root = pkl.trim_end_matches("data.pkl").to_string();
@@ -77,7 +81,8 @@ pub fn read_pth(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, Tensor>, I
             storages.insert(t.key.clone(), data);
         }
         let storage = &storages[&t.key];
-        let tensor = materialize(&t, storage).map_err(|e| container(format!("tensor `{name}`: {e}")))?;
+        let tensor =
+            materialize(&t, storage).map_err(|e| container(format!("tensor `{name}`: {e}")))?;
         if out.insert(name.clone(), tensor).is_some() {
             return Err(container(format!("tensor `{name}` appears twice")));
         }

@@ -99,7 +99,11 @@ pub fn model_from_state_dict(
             let dst = match kind {
                 "weight" => &mut slot.0,
                 "bias" => &mut slot.1,
-                _ => return Err(layout(format!("tensor `{name}` is not `net.N.weight|bias`"))),
+                _ => {
+                    return Err(layout(format!(
+                        "tensor `{name}` is not `net.N.weight|bias`"
+                    )));
+                }
             };
             if dst.replace(t).is_some() {
                 return Err(layout(format!("tensor `{name}` appears twice")));
@@ -112,7 +116,10 @@ pub fn model_from_state_dict(
             behavior.insert(rest.to_string(), t);
         } else if let Some(rest) = n.strip_prefix(CRITIC_PREFIX) {
             critic.insert(rest.to_string(), t);
-        } else if ["q0.", "q0_target.", "vf."].iter().any(|p| n.starts_with(p)) {
+        } else if ["q0.", "q0_target.", "vf."]
+            .iter()
+            .any(|p| n.starts_with(p))
+        {
             critic.insert(n.to_string(), t);
         } else {
             return Err(layout(format!(
@@ -121,7 +128,9 @@ pub fn model_from_state_dict(
         }
     }
     if policy.is_empty() {
-        return Err(layout("no policy tensors (`net.0.weight`, ...) found".into()));
+        return Err(layout(
+            "no policy tensors (`net.0.weight`, ...) found".into(),
+        ));
     }
     let mut layers = Vec::new();
     for (i, (idx, (w, b))) in policy.into_iter().enumerate() {
@@ -192,7 +201,13 @@ fn dim(t: &BTreeMap<String, Tensor>, name: &str, axis: usize) -> Result<usize, S
 fn infer_behavior(t: &BTreeMap<String, Tensor>) -> Result<BehaviorSpec, String> {
     let blocks = t
         .keys()
-        .filter_map(|k| k.strip_prefix("main.blocks.")?.split('.').next()?.parse::<usize>().ok())
+        .filter_map(|k| {
+            k.strip_prefix("main.blocks.")?
+                .split('.')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        })
         .max()
         .map_or(0, |m| m + 1);
     Ok(BehaviorSpec {

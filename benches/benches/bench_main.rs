@@ -1,0 +1,5 @@
+//! criterion benchmarks: `cargo bench -p srpo-benches`.
+
+mod benchmarks;
+
+criterion::criterion_main!(benchmarks::forward::benches, benchmarks::format::benches);

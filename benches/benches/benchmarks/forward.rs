@@ -1,0 +1,55 @@
+//! The policy forward at batch 1 for every dispatch path and the nalgebra reference, on
+//! HalfCheetah's dims (17 → 256 → 256 → 6), interleaved in one run.
+
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group};
+use srpo_benches::{random_obs, random_policy};
+use srpo_policy::reference::ReferencePolicy;
+use srpo_policy::{Kernel, Policy, Scratch};
+
+fn forward(c: &mut Criterion) {
+    for (name, dims) in [
+        ("forward_dirac_17x256x256x6", &[17usize, 256, 256, 6][..]),
+        (
+            "forward_dirac_29x256x256x256x256x8",
+            &[29, 256, 256, 256, 256, 8][..],
+        ),
+    ] {
+        let w = random_policy(dims, 7);
+        let obs = random_obs(dims[0], 3);
+        let mut action = vec![0.0f32; w.act_dim()];
+        let mut g = c.benchmark_group(name);
+        for k in Kernel::available() {
+            let p = match Policy::with_kernel(&w, k) {
+                Ok(p) => p,
+                Err(e) => panic!("{e}"),
+            };
+            let mut s = Scratch::for_policy(&p);
+            g.bench_function(k.name(), |b| {
+                b.iter(|| p.act_with(&mut s, black_box(&obs), black_box(&mut action)))
+            });
+        }
+        let mut r = ReferencePolicy::new(&w);
+        g.bench_function("nalgebra", |b| {
+            b.iter(|| r.act(black_box(&obs), black_box(&mut action)))
+        });
+        g.finish();
+    }
+    // per-observation cost of the batched form
+    let w = random_policy(&[17, 256, 256, 6], 7);
+    let p = Policy::new(&w);
+    let mut s = Scratch::for_policy(&p);
+    let mut g = c.benchmark_group("forward_dirac_17x256x256x6_batch");
+    for n in [1usize, 8, 64] {
+        let obs = random_obs(17 * n, 5);
+        let mut actions = vec![0.0f32; 6 * n];
+        g.throughput(criterion::Throughput::Elements(n as u64));
+        g.bench_function(format!("{}_n{n}", p.kernel()), |b| {
+            b.iter(|| p.act_batch(&mut s, black_box(&obs), black_box(&mut actions)))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, forward);

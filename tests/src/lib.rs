@@ -1,0 +1,196 @@
+//! Support for the integration tests: the committed fixtures under `testdata/`, a seeded RNG,
+//! and small generated models. Nothing here reads `../shared`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+
+use serde::Deserialize;
+use srpo_model_format::{
+    Activation, BehaviorSpec, ComponentWeights, CriticSpec, Limits, Linear, ModelFile, ModelInfo,
+    ObsNorm, PolicyWeights, Tensor,
+};
+
+/// The repository's `testdata/` directory.
+pub fn testdata() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../testdata")
+}
+
+/// The upstream-generated hopper fixture directory.
+pub fn hopper_dir() -> PathBuf {
+    testdata().join("srpo-hopper")
+}
+
+/// The inputs and outputs of `golden_hopper_seed0.json` that the policy tests use.
+#[derive(Debug, Deserialize)]
+pub struct Golden {
+    /// Fixed inputs.
+    pub inputs: GoldenInputs,
+    /// `Dirac_Policy(s)` computed by PyTorch, `[4, 3]`.
+    pub policy_action: Vec<Vec<f32>>,
+}
+
+/// The golden inputs.
+#[derive(Debug, Deserialize)]
+pub struct GoldenInputs {
+    /// States, `[4, 11]`.
+    pub s: Vec<Vec<f32>>,
+}
+
+/// Loads the golden fixture.
+pub fn golden() -> Golden {
+    let path = hopper_dir().join("golden_hopper_seed0.json");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("parsing {}: {e}", path.display()))
+}
+
+/// SplitMix64, for seeded corpora and weights.
+#[derive(Debug, Clone)]
+pub struct Rng(pub u64);
+
+impl Rng {
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in `0..n` (`n > 0`).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+    /// Uniform in [-1, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+    /// `n` uniform values scaled by `scale`.
+    pub fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| self.uniform() * scale).collect()
+    }
+}
+
+fn tensors(table: &[(String, Vec<usize>)], rng: &mut Rng) -> BTreeMap<String, Tensor> {
+    table
+        .iter()
+        .map(|(n, s)| {
+            let data = rng.vec(s.iter().product(), 0.3);
+            (
+                n.clone(),
+                Tensor {
+                    shape: s.clone(),
+                    data,
+                },
+            )
+        })
+        .collect()
+}
+
+/// A small random policy `dims[0] → … → dims[last]` (ReLU, tanh), optionally normalised.
+pub fn random_policy(dims: &[usize], rng: &mut Rng, obs_norm: bool) -> PolicyWeights {
+    let layers = dims
+        .windows(2)
+        .map(|d| Linear {
+            out_dim: d[1],
+            in_dim: d[0],
+            weight: rng.vec(d[0] * d[1], 1.0 / (d[0] as f32).sqrt()),
+            bias: rng.vec(d[1], 0.1),
+        })
+        .collect();
+    let norm = obs_norm.then(|| ObsNorm {
+        mean: rng.vec(dims[0], 1.0),
+        std: (0..dims[0]).map(|_| 0.5 + rng.uniform().abs()).collect(),
+    });
+    PolicyWeights::new(
+        layers,
+        Activation::Relu,
+        Activation::Tanh,
+        norm,
+        &Limits::default(),
+    )
+    .unwrap_or_else(|e| panic!("random policy {dims:?}: {e}"))
+}
+
+/// A tiny model with every optional part: obs normalisation, behaviour model and critic.
+pub fn tiny_full_model(version: u64, seed: u64) -> ModelFile {
+    let mut rng = Rng(seed);
+    let (s, a) = (5, 2);
+    let mut m = ModelFile::new(
+        ModelInfo {
+            model_version: version,
+            created_at: Some("2026-12-14T00:00:00Z".into()),
+            dataset: Some("generated".into()),
+            provenance: Some("srpo-tests".into()),
+            extra: BTreeMap::from([("note".to_string(), "tiny".to_string())]),
+        },
+        random_policy(&[s, 8, 8, a], &mut rng, true),
+    );
+    let bspec = BehaviorSpec {
+        fourier: 4,
+        cond: 8,
+        hidden: 8,
+        blocks: 2,
+        ff: 16,
+    };
+    let cspec = CriticSpec {
+        hidden: 8,
+        layers: 2,
+    };
+    m.behavior = Some(
+        ComponentWeights::new(
+            "behavior",
+            bspec,
+            &bspec.tensors(s, a),
+            tensors(&bspec.tensors(s, a), &mut rng),
+        )
+        .unwrap_or_else(|e| panic!("{e}")),
+    );
+    m.critic = Some(
+        ComponentWeights::new(
+            "critic",
+            cspec,
+            &cspec.tensors(s, a),
+            tensors(&cspec.tensors(s, a), &mut rng),
+        )
+        .unwrap_or_else(|e| panic!("{e}")),
+    );
+    m
+}
+
+/// One raw tensor for [`raw_safetensors`]: name, dtype, shape, bytes.
+pub type RawTensor = (String, safetensors::Dtype, Vec<usize>, Vec<u8>);
+
+/// The tensors and metadata of a serialised file, to be mutated and re-serialised.
+pub fn explode(bytes: &[u8]) -> (Vec<RawTensor>, HashMap<String, String>) {
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(bytes).unwrap_or_else(|e| panic!("{e}"));
+    let st = safetensors::SafeTensors::deserialize(bytes).unwrap_or_else(|e| panic!("{e}"));
+    let mut t: Vec<RawTensor> = st
+        .iter()
+        .map(|(n, v)| {
+            (
+                n.to_string(),
+                v.dtype(),
+                v.shape().to_vec(),
+                v.data().to_vec(),
+            )
+        })
+        .collect();
+    t.sort_by(|a, b| a.0.cmp(&b.0));
+    (t, meta.metadata().clone().unwrap_or_default())
+}
+
+/// Serialises raw tensors and metadata with the safetensors crate (no srpo checks), so tests
+/// can build files our writer never would.
+pub fn raw_safetensors(tensors: &[RawTensor], meta: &HashMap<String, String>) -> Vec<u8> {
+    let views: Vec<_> = tensors
+        .iter()
+        .map(|(n, d, s, b)| {
+            let v = safetensors::tensor::TensorView::new(*d, s.clone(), b)
+                .unwrap_or_else(|e| panic!("tensor {n}: {e}"));
+            (n.as_str(), v)
+        })
+        .collect();
+    safetensors::serialize(views, Some(meta.clone())).unwrap_or_else(|e| panic!("{e}"))
+}

@@ -1,0 +1,28 @@
+use srpo_policy::{Kernel, Policy, Scratch};
+use srpo_tests::{Rng, random_policy};
+
+#[test]
+fn act_does_not_allocate_after_warm_up() {
+    let mut rng = Rng(3);
+    let w = random_policy(&[17, 256, 256, 6], &mut rng, true);
+    let obs = rng.vec(17, 1.0);
+    for kernel in Kernel::available() {
+        let p = Policy::with_kernel(&w, kernel).unwrap_or_else(|e| panic!("{e}"));
+        let mut action = [0.0f32; 6];
+        p.act(&obs, &mut action).unwrap_or_else(|e| panic!("{e}")); // warms the thread scratch
+        let info = allocation_counter::measure(|| {
+            for _ in 0..100 {
+                p.act(&obs, &mut action).unwrap_or_else(|e| panic!("{e}"));
+            }
+        });
+        assert_eq!(info.count_total, 0, "{kernel}: act allocated");
+        let mut s = Scratch::for_policy(&p);
+        let batch = rng.vec(17 * 8, 1.0);
+        let mut out = [0.0f32; 6 * 8];
+        let info = allocation_counter::measure(|| {
+            p.act_batch(&mut s, &batch, &mut out)
+                .unwrap_or_else(|e| panic!("{e}"));
+        });
+        assert_eq!(info.count_total, 0, "{kernel}: act_batch allocated");
+    }
+}

@@ -1,0 +1,10 @@
+//! One integration-test binary (one link on a 2-core machine), a module per purpose.
+
+/// Hostile and mutated model files: every one a typed error, no panic, bounded memory.
+mod corpus;
+/// The forward pass against PyTorch's golden outputs, through both import paths.
+mod golden;
+/// `act` allocates nothing in steady state.
+mod no_alloc;
+/// Write → read round trips and the atomic writer.
+mod roundtrip;
