@@ -39,6 +39,16 @@ pub enum ParseError {
         /// Bytes after the prefix.
         available: u64,
     },
+    /// The header describes more tensor data than the file holds.
+    #[error(
+        "the header describes {claimed} bytes of tensor data but only {available} follow it (truncated file?)"
+    )]
+    DataTruncated {
+        /// End of the last tensor according to the header.
+        claimed: u64,
+        /// Bytes after the header.
+        available: u64,
+    },
     /// The header is not a UTF-8 JSON object.
     #[error("header is not valid JSON: {0}")]
     HeaderJson(String),
@@ -203,20 +213,20 @@ pub enum WeightsError {
 #[non_exhaustive]
 pub enum FormatError {
     /// The file could not be opened or read.
-    #[error("model file {}: {source}", path.display())]
+    #[error("model file {}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// The I/O error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The bytes are not a valid model file.
-    #[error("model file {}: {source}", path.display())]
+    #[error("model file {}: {error}", path.display())]
     Invalid {
         /// The file.
         path: PathBuf,
         /// What is wrong, naming the field.
-        source: ParseError,
+        error: ParseError,
     },
 }
 
@@ -224,7 +234,7 @@ impl FormatError {
     /// The validation error, if this is one.
     pub fn parse_error(&self) -> Option<&ParseError> {
         match self {
-            FormatError::Invalid { source, .. } => Some(source),
+            FormatError::Invalid { error, .. } => Some(error),
             FormatError::Io { .. } => None,
         }
     }
@@ -246,11 +256,11 @@ pub enum WriteError {
         reason: String,
     },
     /// Creating, writing, syncing or renaming failed.
-    #[error("writing {}: {source}", path.display())]
+    #[error("writing {}: {error}", path.display())]
     Io {
         /// The destination (or temp file) path.
         path: PathBuf,
         /// The I/O error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
 }

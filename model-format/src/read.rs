@@ -56,13 +56,13 @@ impl ModelFile {
     /// anything is read.
     pub fn read_with_limits(path: impl AsRef<Path>, limits: &Limits) -> Result<Self, FormatError> {
         let path = path.as_ref();
-        let io = |source| FormatError::Io {
+        let io = |error| FormatError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         };
-        let invalid = |source| FormatError::Invalid {
+        let invalid = |error| FormatError::Invalid {
             path: path.to_path_buf(),
-            source,
+            error,
         };
         let file = std::fs::File::open(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
@@ -88,8 +88,9 @@ impl ModelFile {
     /// Validates a buffer: container, schema, exact tensor set and shapes, checksum, finiteness.
     pub fn parse_with_limits(bytes: &[u8], limits: &Limits) -> Result<Self, ParseError> {
         let header_len = check_framing(bytes, limits)?;
-        let (_, st_meta) =
-            SafeTensors::read_metadata(bytes).map_err(|e| ParseError::Container(e.to_string()))?;
+        let (_, st_meta) = SafeTensors::read_metadata(bytes).map_err(|e| {
+            container_error(e, &bytes[8..8 + header_len], bytes.len() - 8 - header_len)
+        })?;
         let raw = st_meta.metadata().as_ref().ok_or(ParseError::NoMetadata)?;
         let meta = Meta::parse(raw, limits)?;
         let st =
@@ -187,6 +188,25 @@ fn check_framing(bytes: &[u8], limits: &Limits) -> Result<usize, ParseError> {
     Ok(n as usize)
 }
 
+/// Names the commonest container failure, a truncated data buffer, in plain words.
+fn container_error(e: safetensors::SafeTensorError, header: &[u8], available: usize) -> ParseError {
+    let claimed = serde_json::from_slice::<serde_json::Value>(header)
+        .ok()
+        .and_then(|v| {
+            v.as_object()?
+                .values()
+                .filter_map(|t| t.get("data_offsets")?.get(1)?.as_u64())
+                .max()
+        });
+    match claimed {
+        Some(end) if end > available as u64 => ParseError::DataTruncated {
+            claimed: end,
+            available: available as u64,
+        },
+        _ => ParseError::Container(e.to_string()),
+    }
+}
+
 /// serde_json keeps the last of two equal keys; a model file must not say two things at once.
 fn duplicate_top_level_key(header: &[u8]) -> Result<Option<String>, ParseError> {
     struct Keys;
@@ -234,8 +254,8 @@ fn decode_finite(name: &str, bytes: &[u8]) -> Result<Vec<f32>, ParseError> {
     Ok(data)
 }
 
-/// Lower-case hex sha256.
-pub(crate) fn hex_sha256(bytes: &[u8]) -> String {
+/// Lower-case hex sha256 of `bytes` (the form the `sha256` metadata key holds).
+pub fn hex_sha256(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
         .iter()
         .map(|b| format!("{b:02x}"))

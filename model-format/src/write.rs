@@ -197,11 +197,11 @@ fn header_len(bytes: &[u8]) -> Result<usize, WriteError> {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     let io = |p: &Path| {
         let p = p.to_path_buf();
-        move |source| WriteError::Io { path: p, source }
+        move |error| WriteError::Io { path: p, error }
     };
     let name = path.file_name().ok_or_else(|| WriteError::Io {
         path: path.to_path_buf(),
-        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file path"),
+        error: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file path"),
     })?;
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
@@ -217,7 +217,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     tmp.as_file().sync_all().map_err(io(tmp.path()))?;
     tmp.persist(path).map_err(|e| WriteError::Io {
         path: path.to_path_buf(),
-        source: e.error,
+        error: e.error,
     })?;
     std::fs::File::open(dir)
         .and_then(|d| d.sync_all())
@@ -233,4 +233,44 @@ fn set_mode_0644(f: &std::fs::File) -> std::io::Result<()> {
 #[cfg(not(unix))]
 fn set_mode_0644(_: &std::fs::File) -> std::io::Result<()> {
     Ok(())
+}
+
+/// `time` as an RFC 3339 UTC timestamp (`2026-12-14T18:30:00Z`), for the `created_at` key.
+pub fn rfc3339_utc(time: std::time::SystemTime) -> String {
+    let secs = time
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // civil-from-days (H. Hinnant), valid for every date after 1970
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1_460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, UNIX_EPOCH};
+
+    use super::rfc3339_utc;
+
+    #[test]
+    fn timestamps_match_known_dates() {
+        assert_eq!(rfc3339_utc(UNIX_EPOCH), "1970-01-01T00:00:00Z");
+        let at = |s| rfc3339_utc(UNIX_EPOCH + Duration::from_secs(s));
+        assert_eq!(at(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(at(1_797_359_400), "2026-12-15T18:30:00Z");
+        assert_eq!(at(4_102_444_799), "2099-12-31T23:59:59Z");
+    }
 }

@@ -23,12 +23,12 @@ use crate::weights::Tensor;
 #[non_exhaustive]
 pub enum ImportError {
     /// The file could not be read.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// The I/O error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The container (zip, pickle or safetensors) is malformed or uses something unsupported.
     #[error("{}: {reason}", path.display())]
@@ -47,20 +47,20 @@ pub enum ImportError {
         reason: String,
     },
     /// The resulting weights fail validation.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Weights {
         /// The file.
         path: PathBuf,
         /// What is wrong.
-        source: crate::error::WeightsError,
+        error: crate::error::WeightsError,
     },
 }
 
 /// Reads a state_dict from `.safetensors` or `.pth` (PyTorch zip), told apart by content.
 pub fn read_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>, ImportError> {
-    let bytes = std::fs::read(path).map_err(|source| ImportError::Io {
+    let bytes = std::fs::read(path).map_err(|error| ImportError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     if bytes.starts_with(b"PK\x03\x04") {
         read_pth(path, &bytes)

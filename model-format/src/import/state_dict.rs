@@ -162,9 +162,9 @@ pub fn model_from_state_dict(
         }),
         _ => return Err(layout("`obs_mean` and `obs_std` come together".into())),
     };
-    let weights = |source| ImportError::Weights {
+    let weights = |error| ImportError::Weights {
         path: path.to_path_buf(),
-        source,
+        error,
     };
     let policy = PolicyWeights::new(
         layers,
