@@ -1,4 +1,5 @@
 //! Shared workloads for the benchmarks: deterministic random policies of given dims.
+#![forbid(unsafe_code)]
 
 use srpo_model_format::{Activation, Limits, Linear, ModelFile, ModelInfo, PolicyWeights};
 

@@ -1,5 +1,7 @@
 //! `srpo-model`: inspect, run and import SRPO model files.
 
+#![forbid(unsafe_code)]
+
 mod commands;
 
 use std::path::PathBuf;

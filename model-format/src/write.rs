@@ -162,7 +162,7 @@ fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>, WriteError> {
     let mut text = serde_json::to_string(&sort_keys(header))
         .map_err(|e| WriteError::Serialize(e.to_string()))?;
     // the data buffer stays 8-byte aligned, as safetensors pads
-    while text.len() % 8 != 0 {
+    while !text.len().is_multiple_of(8) {
         text.push(' ');
     }
     let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);

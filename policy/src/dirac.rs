@@ -182,7 +182,7 @@ impl Policy {
         obs: &[f32],
         actions: &mut [f32],
     ) -> Result<(), ActError> {
-        if obs.len() % self.obs_dim != 0 {
+        if !obs.len().is_multiple_of(self.obs_dim) {
             return Err(ActError::Ragged {
                 obs_dim: self.obs_dim,
                 found: obs.len(),

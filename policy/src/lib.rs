@@ -5,7 +5,7 @@
 //! input-major into output tiles for the [`Kernel`] chosen at run time (AVX-512, AVX2+FMA or
 //! portable), so [`Policy::act`] is one pass over the weights with no allocation. The hidden
 //! ReLU outputs that are exactly zero are skipped, which halves the weight traffic of a
-//! typical layer without changing the result. [`reference`] is a plain nalgebra forward used to
+//! typical layer without changing the result. [`reference`](mod@reference) is a plain nalgebra forward used to
 //! check and benchmark the kernels.
 
 #![deny(missing_docs)]

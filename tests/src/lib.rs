@@ -1,5 +1,6 @@
 //! Support for the integration tests: the committed fixtures under `testdata/`, a seeded RNG,
 //! and small generated models. Nothing here reads `../shared`.
+#![forbid(unsafe_code)]
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;

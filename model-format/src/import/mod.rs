@@ -4,7 +4,7 @@
 //! whose keys carry `SRPO_policy.` and `diffusion_behavior.` prefixes) either with
 //! `safetensors.torch.save_file` or with `torch.save`. Both are read here without Python:
 //! [`read_state_dict`] detects the container, [`model_from_state_dict`] infers the dims from
-//! the shapes and builds a validated [`ModelFile`].
+//! the shapes and builds a validated [`ModelFile`](crate::ModelFile).
 
 mod pickle;
 mod pth;

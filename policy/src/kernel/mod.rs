@@ -7,7 +7,7 @@
 //!    each non-zero input `i`, broadcast `x[i]` and FMA it with the tile's row `i`, which the
 //!    packing put contiguous (input-major), so the weights stream through once.
 //!
-//! The algorithm is written once, in [`dense_kernel!`], and instantiated per instruction set
+//! The algorithm is written once, in the `dense_kernel!` macro, and instantiated per instruction set
 //! with that set's vector type and operations; the portable instantiation uses plain arrays the
 //! compiler vectorises for the baseline target.
 
