@@ -155,14 +155,28 @@ pub fn act(path: &Path, obs: &str, json: bool, kernel: &str) -> Result<()> {
 }
 
 /// Arguments of `import`.
+#[derive(Debug, clap::Args)]
 pub struct ImportArgs {
-    pub state_dict: PathBuf,
-    pub out: PathBuf,
-    pub version: Option<u64>,
-    pub activation: String,
-    pub output_activation: String,
-    pub dataset: Option<String>,
-    pub force: bool,
+    /// The state_dict file.
+    state_dict: PathBuf,
+    /// Directory to write `model-vNNNNNNNN.safetensors` into (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// Model version; default: one more than the highest valid version already in DIR.
+    #[arg(long)]
+    version: Option<u64>,
+    /// Hidden-layer activation (SRPO: relu).
+    #[arg(long, default_value = "relu", value_parser = ["relu", "tanh", "mish", "identity"])]
+    activation: String,
+    /// Output activation (SRPO: tanh).
+    #[arg(long, default_value = "tanh", value_parser = ["relu", "tanh", "mish", "identity"])]
+    output_activation: String,
+    /// Dataset name recorded in the file's provenance.
+    #[arg(long)]
+    dataset: Option<String>,
+    /// Replace an existing file of the same version.
+    #[arg(long)]
+    force: bool,
 }
 
 /// The highest valid model version among the `.safetensors` files of `dir` (0 if none).

@@ -53,28 +53,14 @@ enum Command {
     /// `SRPO_policy.` prefix of `SRPO.state_dict()` is accepted, and `diffusion_behavior.*` and
     /// critic (`q0.*`, `q0_target.*`, `vf.*`) tensors are kept as the optional components.
     /// Dims come from the shapes.
-    Import {
-        /// The state_dict file.
-        state_dict: PathBuf,
-        /// Directory to write `model-vNNNNNNNN.safetensors` into (created if missing).
-        #[arg(long)]
-        out: PathBuf,
-        /// Model version; default: one more than the highest valid version already in DIR.
-        #[arg(long)]
-        version: Option<u64>,
-        /// Hidden-layer activation (SRPO: relu).
-        #[arg(long, default_value = "relu", value_parser = ["relu", "tanh", "mish", "identity"])]
-        activation: String,
-        /// Output activation (SRPO: tanh).
-        #[arg(long, default_value = "tanh", value_parser = ["relu", "tanh", "mish", "identity"])]
-        output_activation: String,
-        /// Dataset name recorded in the file's provenance.
-        #[arg(long)]
-        dataset: Option<String>,
-        /// Replace an existing file of the same version.
-        #[arg(long)]
-        force: bool,
-    },
+    /// Turn a PyTorch state_dict (.safetensors without srpo metadata, or .pth from
+    /// `torch.save`) into a versioned model file in DIR, written atomically.
+    ///
+    /// Tensor names follow SRPO's `Dirac_Policy` (`net.0.weight`, ... `[out, in]`); the
+    /// `SRPO_policy.` prefix of `SRPO.state_dict()` is accepted, and `diffusion_behavior.*` and
+    /// critic (`q0.*`, `q0_target.*`, `vf.*`) tensors are kept as the optional components.
+    /// Dims come from the shapes.
+    Import(commands::ImportArgs),
     /// List the forward kernels and which this CPU supports.
     Kernels,
     /// End-to-end demo on the bundled hopper policy (made with the official PyTorch modules):
@@ -96,23 +82,7 @@ fn main() -> ExitCode {
             json,
             kernel,
         } => commands::act(&file, &obs, json, &kernel),
-        Command::Import {
-            state_dict,
-            out,
-            version,
-            activation,
-            output_activation,
-            dataset,
-            force,
-        } => commands::import(&commands::ImportArgs {
-            state_dict,
-            out,
-            version,
-            activation,
-            output_activation,
-            dataset,
-            force,
-        }),
+        Command::Import(args) => commands::import(&args),
         Command::Kernels => commands::kernels(),
         Command::Demo { iterations } => commands::demo(iterations),
     };

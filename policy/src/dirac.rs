@@ -228,37 +228,12 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use proptest::prelude::*;
-    use srpo_model_format::{Limits, Linear};
 
     use super::*;
     use crate::reference;
 
     fn weights(dims: &[usize], seed: u64, act: Activation, norm: bool) -> PolicyWeights {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut rnd = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        };
-        let layers = dims
-            .windows(2)
-            .map(|d| {
-                let scale = 1.0 / (d[0] as f32).sqrt();
-                Linear {
-                    out_dim: d[1],
-                    in_dim: d[0],
-                    weight: (0..d[0] * d[1]).map(|_| rnd() * scale).collect(),
-                    bias: (0..d[1]).map(|_| rnd() * scale).collect(),
-                }
-            })
-            .collect();
-        let obs_norm = norm.then(|| ObsNorm {
-            mean: (0..dims[0]).map(|_| rnd()).collect(),
-            std: (0..dims[0]).map(|_| 0.5 + rnd().abs()).collect(),
-        });
-        PolicyWeights::new(layers, act, Activation::Tanh, obs_norm, &Limits::default())
-            .expect("valid weights")
+        srpo_tests::random_policy_with(dims, &mut srpo_tests::Rng(seed), act, norm)
     }
 
     fn close(a: &[f32], b: &[f32]) -> Result<(), TestCaseError> {

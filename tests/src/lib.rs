@@ -72,8 +72,13 @@ impl Rng {
     }
 }
 
-fn tensors(table: &[(String, Vec<usize>)], rng: &mut Rng) -> BTreeMap<String, Tensor> {
-    table
+fn component<S>(
+    name: &'static str,
+    spec: S,
+    table: &[(String, Vec<usize>)],
+    rng: &mut Rng,
+) -> ComponentWeights<S> {
+    let tensors = table
         .iter()
         .map(|(n, s)| {
             let data = rng.vec(s.iter().product(), 0.3);
@@ -85,18 +90,30 @@ fn tensors(table: &[(String, Vec<usize>)], rng: &mut Rng) -> BTreeMap<String, Te
                 },
             )
         })
-        .collect()
+        .collect();
+    ComponentWeights::new(name, spec, table, tensors).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// A small random policy `dims[0] → … → dims[last]` (ReLU, tanh), optionally normalised.
+/// A random policy `dims[0] → … → dims[last]` (ReLU, tanh), optionally normalised, scaled
+/// like PyTorch's default init so about half the hidden ReLU outputs are zero.
 pub fn random_policy(dims: &[usize], rng: &mut Rng, obs_norm: bool) -> PolicyWeights {
+    random_policy_with(dims, rng, Activation::Relu, obs_norm)
+}
+
+/// [`random_policy`] with another hidden activation.
+pub fn random_policy_with(
+    dims: &[usize],
+    rng: &mut Rng,
+    activation: Activation,
+    obs_norm: bool,
+) -> PolicyWeights {
     let layers = dims
         .windows(2)
         .map(|d| Linear {
             out_dim: d[1],
             in_dim: d[0],
             weight: rng.vec(d[0] * d[1], 1.0 / (d[0] as f32).sqrt()),
-            bias: rng.vec(d[1], 0.1),
+            bias: rng.vec(d[1], 1.0 / (d[0] as f32).sqrt()),
         })
         .collect();
     let norm = obs_norm.then(|| ObsNorm {
@@ -105,7 +122,7 @@ pub fn random_policy(dims: &[usize], rng: &mut Rng, obs_norm: bool) -> PolicyWei
     });
     PolicyWeights::new(
         layers,
-        Activation::Relu,
+        activation,
         Activation::Tanh,
         norm,
         &Limits::default(),
@@ -138,24 +155,8 @@ pub fn tiny_full_model(version: u64, seed: u64) -> ModelFile {
         hidden: 8,
         layers: 2,
     };
-    m.behavior = Some(
-        ComponentWeights::new(
-            "behavior",
-            bspec,
-            &bspec.tensors(s, a),
-            tensors(&bspec.tensors(s, a), &mut rng),
-        )
-        .unwrap_or_else(|e| panic!("{e}")),
-    );
-    m.critic = Some(
-        ComponentWeights::new(
-            "critic",
-            cspec,
-            &cspec.tensors(s, a),
-            tensors(&cspec.tensors(s, a), &mut rng),
-        )
-        .unwrap_or_else(|e| panic!("{e}")),
-    );
+    m.behavior = Some(component("behavior", bspec, &bspec.tensors(s, a), &mut rng));
+    m.critic = Some(component("critic", cspec, &cspec.tensors(s, a), &mut rng));
     m
 }
 
@@ -185,6 +186,14 @@ pub fn explode(bytes: &[u8]) -> (Vec<RawTensor>, HashMap<String, String>) {
 /// Serialises raw tensors and metadata with the safetensors crate (no srpo checks), so tests
 /// can build files our writer never would.
 pub fn raw_safetensors(tensors: &[RawTensor], meta: &HashMap<String, String>) -> Vec<u8> {
+    raw_safetensors_opt(tensors, Some(meta))
+}
+
+/// [`raw_safetensors`], with no `__metadata__` at all when `meta` is `None`.
+pub fn raw_safetensors_opt(
+    tensors: &[RawTensor],
+    meta: Option<&HashMap<String, String>>,
+) -> Vec<u8> {
     let views: Vec<_> = tensors
         .iter()
         .map(|(n, d, s, b)| {
@@ -193,5 +202,5 @@ pub fn raw_safetensors(tensors: &[RawTensor], meta: &HashMap<String, String>) ->
             (n.as_str(), v)
         })
         .collect();
-    safetensors::serialize(views, Some(meta.clone())).unwrap_or_else(|e| panic!("{e}"))
+    safetensors::serialize(views, meta.cloned()).unwrap_or_else(|e| panic!("{e}"))
 }

@@ -7,7 +7,9 @@ use safetensors::Dtype;
 use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_state_dict};
 use srpo_model_format::schema::keys;
 use srpo_model_format::{Limits, ModelFile, ModelInfo, ParseError};
-use srpo_tests::{RawTensor, Rng, explode, hopper_dir, raw_safetensors, tiny_full_model};
+use srpo_tests::{
+    RawTensor, Rng, explode, hopper_dir, raw_safetensors, raw_safetensors_opt, tiny_full_model,
+};
 
 type Check = Box<dyn Fn(&ParseError) -> bool>;
 
@@ -195,17 +197,7 @@ fn mutations(name: &str, base: &[u8], rng: &mut Rng, every_truncation: bool) -> 
     }
     out.push(case(
         format!("{name}: no __metadata__"),
-        {
-            let views: Vec<_> = tensors
-                .iter()
-                .map(|(n, d, s, b)| {
-                    let v = safetensors::tensor::TensorView::new(*d, s.clone(), b)
-                        .unwrap_or_else(|e| panic!("{e}"));
-                    (n.as_str(), v)
-                })
-                .collect();
-            safetensors::serialize(views, None).unwrap_or_else(|e| panic!("{e}"))
-        },
+        raw_safetensors_opt(&tensors, None),
         Box::new(|e| matches!(e, ParseError::NoMetadata)),
     ));
 

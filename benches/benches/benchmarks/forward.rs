@@ -4,9 +4,9 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group};
-use srpo_benches::{random_obs, random_policy};
 use srpo_policy::reference::ReferencePolicy;
 use srpo_policy::{Kernel, Policy, Scratch};
+use srpo_tests::{Rng, random_policy};
 
 fn forward(c: &mut Criterion) {
     for (name, dims) in [
@@ -16,8 +16,9 @@ fn forward(c: &mut Criterion) {
             &[29, 256, 256, 256, 256, 8][..],
         ),
     ] {
-        let w = random_policy(dims, 7);
-        let obs = random_obs(dims[0], 3);
+        let mut rng = Rng(7);
+        let w = random_policy(dims, &mut rng, false);
+        let obs = rng.vec(dims[0], 1.0);
         let mut action = vec![0.0f32; w.act_dim()];
         let mut g = c.benchmark_group(name);
         for k in Kernel::available() {
@@ -37,12 +38,13 @@ fn forward(c: &mut Criterion) {
         g.finish();
     }
     // per-observation cost of the batched form
-    let w = random_policy(&[17, 256, 256, 6], 7);
+    let mut rng = Rng(7);
+    let w = random_policy(&[17, 256, 256, 6], &mut rng, false);
     let p = Policy::new(&w);
     let mut s = Scratch::for_policy(&p);
     let mut g = c.benchmark_group("forward_dirac_17x256x256x6_batch");
     for n in [1usize, 8, 64] {
-        let obs = random_obs(17 * n, 5);
+        let obs = rng.vec(17 * n, 1.0);
         let mut actions = vec![0.0f32; 6 * n];
         g.throughput(criterion::Throughput::Elements(n as u64));
         g.bench_function(format!("{}_n{n}", p.kernel()), |b| {
