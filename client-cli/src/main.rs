@@ -1,0 +1,190 @@
+//! `srpo-client`: ask an `srpo-server` for actions, its status, or its latency.
+#![forbid(unsafe_code)]
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use srpo_client::{ClientOptions, PolicyClient, WaitMode};
+
+/// Query an srpo-server over iceoryx2 shared memory.
+///
+/// Exit status: 0 success, 1 error (no server, timeout, rejected request), 2 bad usage.
+#[derive(Debug, Parser)]
+#[command(name = "srpo-client", version, about, long_about)]
+struct Cli {
+    /// iceoryx2 service name of the server.
+    #[arg(
+        long,
+        env = "SRPO_SERVICE",
+        default_value = "srpo/policy",
+        global = true
+    )]
+    service: String,
+    /// spin: busy-poll for the answer (lowest latency); block: sleep until woken.
+    #[arg(long, default_value = "block", value_parser = ["spin", "block"], global = true)]
+    wait: String,
+    /// Longest wait for one answer, ms.
+    #[arg(long, default_value_t = 1000, global = true)]
+    timeout_ms: u64,
+    /// How long to wait for the server to appear, ms.
+    #[arg(long, default_value_t = 5000, global = true)]
+    connect_timeout_ms: u64,
+    /// iceoryx2 domain; must match the server's.
+    #[arg(long, env = "SRPO_DOMAIN", global = true)]
+    domain: Option<String>,
+    /// iceoryx2 root directory; must match the server's.
+    #[arg(long, env = "SRPO_IOX_ROOT", global = true)]
+    iox_root: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// One action for an observation.
+    Act {
+        /// The observation, comma-separated (`--obs=-0.1,0.2,...`).
+        #[arg(long, allow_hyphen_values = true, value_name = "V,V,...")]
+        obs: String,
+        /// Print `{"action": [...], "model_version": N}`.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The server's model version, dims, uptime and counters.
+    Status {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Client-side round-trip latency over N requests (zero observations).
+    Ping {
+        /// Requests to send.
+        #[arg(short = 'n', long, default_value_t = 10_000)]
+        count: u64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let opts = ClientOptions {
+        timeout: Duration::from_millis(cli.timeout_ms),
+        connect_timeout: Duration::from_millis(cli.connect_timeout_ms),
+        wait: WaitMode::from_name(&cli.wait).unwrap_or(WaitMode::Block),
+        domain: cli.domain,
+        iox_root: cli.iox_root,
+    };
+    let mut client = PolicyClient::connect(&cli.service, &opts)
+        .with_context(|| format!("connecting to service {:?}", cli.service))?;
+    match cli.command {
+        Command::Act { obs, json } => {
+            let obs = parse_obs(&obs)?;
+            let a = client.act(&obs)?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"action": a.values, "model_version": a.model_version})
+                );
+            } else {
+                let v: Vec<String> = a.values.iter().map(|x| format!("{x:.7}")).collect();
+                println!(
+                    "action {}  (model version {})",
+                    v.join(","),
+                    a.model_version
+                );
+            }
+        }
+        Command::Status { json } => {
+            let s = client.status()?;
+            let v = serde_json::json!({
+                "model_version": s.model_version,
+                "obs_dim": s.obs_dim,
+                "act_dim": s.act_dim,
+                "wait": if s.wait_mode == 0 { "spin" } else { "block" },
+                "uptime_s": s.uptime_ns as f64 / 1e9,
+                "clients": s.clients,
+                "requests": s.requests,
+                "errors": s.errors,
+                "errors_by_kind": {
+                    "bad_protocol": s.errors_bad_protocol,
+                    "wrong_obs_len": s.errors_wrong_obs_len,
+                    "non_finite": s.errors_non_finite,
+                    "deadline_expired": s.errors_deadline,
+                },
+                "service_us": {
+                    "p50": s.p50_ns as f64 / 1e3,
+                    "p99": s.p99_ns as f64 / 1e3,
+                    "p999": s.p999_ns as f64 / 1e3,
+                },
+            });
+            if json {
+                println!("{v}");
+            } else {
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            }
+        }
+        Command::Ping { count, json } => {
+            let obs = vec![0.0f32; client.obs_dim()];
+            let mut action = vec![0.0f32; client.act_dim()];
+            let mut h = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
+                .context("histogram")?;
+            let t_all = Instant::now();
+            for _ in 0..count {
+                let t = Instant::now();
+                client.act_into(&obs, &mut action)?;
+                h.saturating_record(t.elapsed().as_nanos() as u64);
+            }
+            let wall = t_all.elapsed();
+            let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"n": count, "p50_us": us(0.5), "p99_us": us(0.99),
+                        "p999_us": us(0.999), "max_us": h.max() as f64 / 1e3,
+                        "rate_per_s": count as f64 / wall.as_secs_f64()})
+                );
+            } else {
+                println!(
+                    "{count} requests: p50 {:.2} µs  p99 {:.2} µs  p99.9 {:.2} µs  max {:.2} µs  ({:.0} req/s)",
+                    us(0.5),
+                    us(0.99),
+                    us(0.999),
+                    h.max() as f64 / 1e3,
+                    count as f64 / wall.as_secs_f64()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn parse_obs(text: &str) -> Result<Vec<f32>> {
+    text.split(',')
+        .enumerate()
+        .map(|(i, s)| {
+            let v: f32 = s
+                .trim()
+                .parse()
+                .with_context(|| format!("--obs value {} ({s:?}) is not a number", i + 1))?;
+            if !v.is_finite() {
+                bail!("--obs value {} is {v}; observations must be finite", i + 1);
+            }
+            Ok(v)
+        })
+        .collect()
+}

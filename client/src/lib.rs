@@ -1,0 +1,526 @@
+//! The library controllers link to get actions from an `srpo-server`.
+//!
+//! ```no_run
+//! use srpo_client::{ClientOptions, PolicyClient};
+//! let mut client = PolicyClient::connect("srpo/policy", &ClientOptions::default())?;
+//! let obs = vec![0.0f32; client.obs_dim()];
+//! let action = client.act(&obs)?;
+//! println!("{:?} from model version {}", action.values, action.model_version);
+//! # Ok::<(), srpo_client::ClientError>(())
+//! ```
+//!
+//! Every answer carries the version of the model that computed it. A request that gets no
+//! answer in time is a [`ClientError::Timeout`]; when the server is gone the client says so
+//! ([`ClientError::ServerGone`]) and reconnects by itself on a later call once a server is back.
+//! It depends only on the wire types and iceoryx2: no model or training code.
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+use srpo_wire::{
+    MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames,
+    StatusRequest, attr, iceoryx_config,
+};
+pub use srpo_wire::{Status, WaitMode};
+
+/// Why a call failed. Controllers branch on these.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// No answer within the timeout.
+    #[error("no answer within {0:?}")]
+    Timeout(Duration),
+    /// No server is serving the service (never started, stopped or died); the client
+    /// reconnects on a later call once one is back.
+    #[error("no server on service {0:?}")]
+    ServerGone(String),
+    /// The observation or the service does not have the dims expected.
+    #[error("dimension mismatch: {what} is {found}, expected {expected}")]
+    DimMismatch {
+        /// What was compared.
+        what: &'static str,
+        /// What the server (or caller) expects.
+        expected: usize,
+        /// What was found.
+        found: usize,
+    },
+    /// The server answered with an error status.
+    #[error("request rejected by the server: {}", .0.name())]
+    Rejected(Status),
+    /// The service speaks another protocol version.
+    #[error("protocol mismatch: the server speaks {found:?}, this client {PROTOCOL_VERSION}")]
+    Protocol {
+        /// The server's protocol attribute.
+        found: String,
+    },
+    /// An iceoryx2 operation failed.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+}
+
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError {
+    move |e| ClientError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// How the client connects and waits.
+#[derive(Debug, Clone)]
+pub struct ClientOptions {
+    /// Longest wait for one answer.
+    pub timeout: Duration,
+    /// How long `connect` waits for a server to appear.
+    pub connect_timeout: Duration,
+    /// Spin (lowest latency) or block (no CPU while waiting) for answers.
+    pub wait: WaitMode,
+    /// iceoryx2 domain; must match the server's.
+    pub domain: Option<String>,
+    /// iceoryx2 root directory; must match the server's.
+    pub iox_root: Option<PathBuf>,
+}
+
+impl Default for ClientOptions {
+    fn default() -> Self {
+        ClientOptions {
+            timeout: Duration::from_secs(1),
+            connect_timeout: Duration::from_secs(5),
+            wait: WaitMode::Block,
+            domain: None,
+            iox_root: None,
+        }
+    }
+}
+
+/// One answer: the action and which model computed it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Action {
+    /// The action values.
+    pub values: Vec<f32>,
+    /// `model_version` of the model that computed them.
+    pub model_version: u64,
+    /// The request's sequence number.
+    pub seq: u64,
+    /// Server-side compute time.
+    pub server_ns: u64,
+}
+
+/// What [`PolicyClient::act_into`] returns besides the action values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Answer {
+    /// `model_version` of the model that computed the action.
+    pub model_version: u64,
+    /// The request's sequence number.
+    pub seq: u64,
+    /// Server-side compute time.
+    pub server_ns: u64,
+}
+
+type PolicyPort = Client<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>;
+type StatusPort = Client<ipc::Service, StatusRequest, (), ServerStatus, ()>;
+type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    [f32],
+    RequestHeader,
+    PolicyResponse,
+    (),
+>;
+
+struct Connection {
+    service: PolicyService,
+    port: PolicyPort,
+    status: Option<StatusPort>,
+    wake_server_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    wake_server: Notifier<ipc::Service>,
+    wake_me: Option<Listener<ipc::Service>>,
+}
+
+impl Connection {
+    /// Wakes the server if it blocks (a spinning server has no listener and needs no syscall).
+    fn wake_server(&self) -> Result<(), ClientError> {
+        if self
+            .wake_server_service
+            .dynamic_config()
+            .number_of_listeners()
+            > 0
+        {
+            self.wake_server
+                .notify()
+                .map_err(ipc("waking the server"))?;
+        }
+        Ok(())
+    }
+}
+
+/// A connection to one `srpo-server`. Not thread-safe (iceoryx2 ports are `!Send`): one client
+/// per controller thread.
+pub struct PolicyClient {
+    node: Node<ipc::Service>,
+    names: ServiceNames,
+    opts: ClientOptions,
+    conn: Option<Connection>,
+    obs_dim: usize,
+    act_dim: usize,
+    seq: u64,
+}
+
+impl std::fmt::Debug for PolicyClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicyClient")
+            .field("service", &self.names.policy)
+            .field("obs_dim", &self.obs_dim)
+            .field("act_dim", &self.act_dim)
+            .field("connected", &self.conn.is_some())
+            .finish()
+    }
+}
+
+impl PolicyClient {
+    /// Connects to the server of `service`, waiting up to `opts.connect_timeout` for it.
+    pub fn connect(service: &str, opts: &ClientOptions) -> Result<Self, ClientError> {
+        let iox = iceoryx_config(opts.domain.as_deref(), opts.iox_root.as_deref())
+            .map_err(ClientError::Ipc)?;
+        let node = NodeBuilder::new()
+            .config(&iox)
+            .create::<ipc::Service>()
+            .map_err(ipc("creating the node"))?;
+        let mut client = PolicyClient {
+            node,
+            names: ServiceNames::new(service),
+            opts: opts.clone(),
+            conn: None,
+            obs_dim: 0,
+            act_dim: 0,
+            seq: 0,
+        };
+        let deadline = Instant::now() + opts.connect_timeout;
+        loop {
+            match client.open() {
+                Ok(()) => return Ok(client),
+                Err(ClientError::ServerGone(_)) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// Observation width the server takes.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    /// Action width the server returns.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    fn open(&mut self) -> Result<(), ClientError> {
+        let gone = || ClientError::ServerGone(self.names.policy.clone());
+        let name: ServiceName = self
+            .names
+            .policy
+            .as_str()
+            .try_into()
+            .map_err(ipc("service name"))?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .request_response::<[f32], PolicyResponse>()
+            .request_user_header::<RequestHeader>()
+            .open()
+            .map_err(|e| match e {
+                RequestResponseOpenError::DoesNotExist => gone(),
+                other => ClientError::Ipc(format!("opening {:?}: {other:?}", self.names.policy)),
+            })?;
+        let read = |key: &str| -> Option<String> {
+            let k = key.try_into().ok()?;
+            service.attributes().key_value(&k, 0).map(|v| v.to_string())
+        };
+        let protocol = read(attr::PROTOCOL).unwrap_or_default();
+        if protocol != PROTOCOL_VERSION.to_string() {
+            return Err(ClientError::Protocol { found: protocol });
+        }
+        let dim = |key: &'static str| -> Result<usize, ClientError> {
+            read(key)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| ClientError::Ipc(format!("service attribute {key} missing")))
+        };
+        let (obs_dim, act_dim) = (dim(attr::OBS_DIM)?, dim(attr::ACT_DIM)?);
+        if act_dim > MAX_ACT {
+            return Err(ClientError::DimMismatch {
+                what: "act_dim",
+                expected: MAX_ACT,
+                found: act_dim,
+            });
+        }
+        if self.conn.is_none()
+            && self.obs_dim != 0
+            && (obs_dim, act_dim) != (self.obs_dim, self.act_dim)
+        {
+            return Err(ClientError::DimMismatch {
+                what: "obs_dim of the restarted server",
+                expected: self.obs_dim,
+                found: obs_dim,
+            });
+        }
+        if service.dynamic_config().number_of_servers() == 0 {
+            return Err(gone());
+        }
+        let port = service
+            .client_builder()
+            .initial_max_slice_len(obs_dim.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc("creating the client port"))?;
+        let event = |n: &str| -> Result<_, ClientError> {
+            let name: ServiceName = n.try_into().map_err(ipc("event name"))?;
+            self.node
+                .service_builder(&name)
+                .event()
+                .open()
+                .map_err(ipc("opening an event service"))
+        };
+        // the server may block while this client spins, or the other way round: wake it
+        // whenever it listens, and listen only when this client blocks
+        let wake_server_service = event(&self.names.wake_server)?;
+        let wake_server = wake_server_service
+            .notifier_builder()
+            .create()
+            .map_err(ipc("creating the notifier"))?;
+        let wake_me = match self.opts.wait {
+            WaitMode::Spin => None,
+            WaitMode::Block => Some(
+                event(&self.names.wake_clients)?
+                    .listener_builder()
+                    .create()
+                    .map_err(ipc("creating the listener"))?,
+            ),
+        };
+        self.obs_dim = obs_dim;
+        self.act_dim = act_dim;
+        self.conn = Some(Connection {
+            service,
+            port,
+            status: None,
+            wake_server_service,
+            wake_server,
+            wake_me,
+        });
+        Ok(())
+    }
+
+    fn connection(&mut self) -> Result<&Connection, ClientError> {
+        if self.conn.is_none() {
+            self.open()?;
+        }
+        self.conn
+            .as_ref()
+            .ok_or_else(|| ClientError::ServerGone(self.names.policy.clone()))
+    }
+
+    /// Forgets the connection if no server serves it any more (after a dead-node cleanup),
+    /// so the next call reconnects.
+    fn check_server(&mut self) -> ClientError {
+        self.node.try_cleanup_dead_nodes();
+        let alive = self
+            .conn
+            .as_ref()
+            .is_some_and(|c| c.service.dynamic_config().number_of_servers() > 0);
+        if alive {
+            ClientError::Timeout(self.opts.timeout)
+        } else {
+            self.conn = None;
+            ClientError::ServerGone(self.names.policy.clone())
+        }
+    }
+
+    /// One action for `obs`.
+    pub fn act(&mut self, obs: &[f32]) -> Result<Action, ClientError> {
+        let mut values = vec![0.0; self.act_dim.max(1)];
+        let answer = self.act_into(obs, &mut values)?;
+        values.truncate(self.act_dim);
+        Ok(Action {
+            values,
+            model_version: answer.model_version,
+            seq: answer.seq,
+            server_ns: answer.server_ns,
+        })
+    }
+
+    /// One action for `obs`, written into `action` (`act_dim` values); no allocation.
+    pub fn act_into(&mut self, obs: &[f32], action: &mut [f32]) -> Result<Answer, ClientError> {
+        self.request(obs, PROTOCOL_VERSION, 0, action)
+    }
+
+    /// Like [`act_into`](Self::act_into), with an absolute deadline (ns since the Unix epoch)
+    /// after which the server must not compute the action.
+    pub fn act_with_deadline(
+        &mut self,
+        obs: &[f32],
+        deadline_unix_ns: u64,
+        action: &mut [f32],
+    ) -> Result<Answer, ClientError> {
+        self.request(obs, PROTOCOL_VERSION, deadline_unix_ns, action)
+    }
+
+    /// Sends a request exactly as given, without the client-side checks: for tests of the
+    /// server's validation.
+    #[doc(hidden)]
+    pub fn act_unchecked(
+        &mut self,
+        obs: &[f32],
+        protocol: u32,
+        action: &mut [f32],
+    ) -> Result<Answer, ClientError> {
+        self.request(obs, protocol, 0, action)
+    }
+
+    fn request(
+        &mut self,
+        obs: &[f32],
+        protocol: u32,
+        deadline_unix_ns: u64,
+        action: &mut [f32],
+    ) -> Result<Answer, ClientError> {
+        let checked = protocol == PROTOCOL_VERSION;
+        self.connection()?;
+        if checked && obs.len() != self.obs_dim {
+            return Err(ClientError::DimMismatch {
+                what: "observation length",
+                expected: self.obs_dim,
+                found: obs.len(),
+            });
+        }
+        if action.len() < self.act_dim {
+            return Err(ClientError::DimMismatch {
+                what: "action buffer",
+                expected: self.act_dim,
+                found: action.len(),
+            });
+        }
+        self.seq += 1;
+        let seq = self.seq;
+        let timeout = self.opts.timeout;
+        let conn = self.connection()?;
+        let mut req = conn
+            .port
+            .loan_slice_uninit(obs.len())
+            .map_err(ipc("loaning a request"))?;
+        *req.user_header_mut() = RequestHeader {
+            protocol,
+            flags: 0,
+            seq,
+            deadline_unix_ns,
+        };
+        let pending = req
+            .write_from_slice(obs)
+            .send()
+            .map_err(ipc("sending the request"))?;
+        if pending.number_of_server_connections() == 0 {
+            drop(pending);
+            return Err(self.check_server());
+        }
+        conn.wake_server()?;
+        let start = Instant::now();
+        let mut spins: u32 = 0;
+        let response = loop {
+            match pending.receive() {
+                Ok(Some(r)) => break *r.payload(),
+                Ok(None) => {}
+                Err(e) => return Err(ClientError::Ipc(format!("receiving: {e:?}"))),
+            }
+            match &conn.wake_me {
+                Some(listener) => {
+                    let left = timeout.saturating_sub(start.elapsed());
+                    if left.is_zero() {
+                        drop(pending);
+                        return Err(self.check_server());
+                    }
+                    // a wake-up may be for another client's answer: loop and look again
+                    listener
+                        .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
+                        .map_err(ipc("waiting"))?;
+                }
+                None => {
+                    spins = spins.wrapping_add(1);
+                    if spins.is_multiple_of(1024) && start.elapsed() >= timeout {
+                        drop(pending);
+                        return Err(self.check_server());
+                    }
+                    core::hint::spin_loop();
+                }
+            }
+        };
+        if response.seq != seq {
+            return Err(ClientError::Ipc(format!(
+                "answer for request {} arrived for request {seq}",
+                response.seq
+            )));
+        }
+        let status = Status::from_u32(response.status);
+        if status != Status::Ok {
+            return Err(ClientError::Rejected(status));
+        }
+        let values = response.action();
+        action[..values.len()].copy_from_slice(values);
+        Ok(Answer {
+            model_version: response.model_version,
+            seq,
+            server_ns: response.compute_ns,
+        })
+    }
+
+    /// The server's status: model version, dims, uptime, counters, service-time percentiles.
+    pub fn status(&mut self) -> Result<ServerStatus, ClientError> {
+        let timeout = self.opts.timeout;
+        let names = self.names.clone();
+        let node_ptr = &self.node;
+        let conn = match self.conn.as_mut() {
+            Some(c) => c,
+            None => return Err(ClientError::ServerGone(names.policy)),
+        };
+        if conn.status.is_none() {
+            let name: ServiceName = names
+                .status
+                .as_str()
+                .try_into()
+                .map_err(ipc("service name"))?;
+            let service = node_ptr
+                .service_builder(&name)
+                .request_response::<StatusRequest, ServerStatus>()
+                .open()
+                .map_err(ipc("opening the status service"))?;
+            conn.status = Some(
+                service
+                    .client_builder()
+                    .create()
+                    .map_err(ipc("creating the status port"))?,
+            );
+        }
+        let port = conn
+            .status
+            .as_ref()
+            .ok_or_else(|| ClientError::Ipc("no status port".into()))?;
+        let pending = port
+            .send_copy(StatusRequest {
+                protocol: PROTOCOL_VERSION,
+                flags: 0,
+            })
+            .map_err(ipc("sending the status request"))?;
+        conn.wake_server()?;
+        let start = Instant::now();
+        loop {
+            if let Some(r) = pending.receive().map_err(ipc("receiving"))? {
+                return Ok(*r.payload());
+            }
+            if start.elapsed() >= timeout {
+                return Err(ClientError::Timeout(timeout));
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+}

@@ -1,0 +1,86 @@
+//! `srpo-server` as a library: [`run`] serves the newest valid model of a directory over
+//! iceoryx2 request-response until SIGINT/SIGTERM (or a stop flag), so tests and embedders
+//! start the real server in-process or as a child.
+//!
+//! Layout: [`registry`] loads and holds the served model (behind an `ArcSwap`, so a reload is
+//! one pointer swap and in-flight requests finish on the version they started with), `serve`
+//! runs the request loop in spin or block mode, [`stats`] keeps the counters and the service-time
+//! histogram.
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+pub mod registry;
+mod serve;
+pub mod stats;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+pub use serve::run_until;
+use srpo_policy::Kernel;
+pub use srpo_wire::WaitMode;
+
+/// Everything the server needs to start.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Directory of model files; the highest valid `model_version` is served.
+    pub models: PathBuf,
+    /// Base iceoryx2 service name.
+    pub service: String,
+    /// How the server waits for requests.
+    pub wait: WaitMode,
+    /// Pin the serving thread to this CPU (Linux).
+    pub pin_cpu: Option<usize>,
+    /// Most clients at once.
+    pub max_clients: usize,
+    /// How often dead clients are cleaned up.
+    pub cleanup_interval: Duration,
+    /// How often a stats line is logged (`None`: never).
+    pub stats_interval: Option<Duration>,
+    /// iceoryx2 domain (file prefix) isolating this server's services.
+    pub domain: Option<String>,
+    /// iceoryx2 root directory (tests use a private one).
+    pub iox_root: Option<PathBuf>,
+    /// Forward kernel; `None` picks the fastest this CPU runs.
+    pub kernel: Option<Kernel>,
+}
+
+impl Config {
+    /// Defaults for a model directory and a service name.
+    pub fn new(models: impl Into<PathBuf>, service: impl Into<String>) -> Self {
+        Config {
+            models: models.into(),
+            service: service.into(),
+            wait: WaitMode::Block,
+            pin_cpu: None,
+            max_clients: 32,
+            cleanup_interval: Duration::from_millis(250),
+            stats_interval: Some(Duration::from_secs(10)),
+            domain: None,
+            iox_root: None,
+            kernel: None,
+        }
+    }
+}
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ServeError {
+    /// No model could be loaded.
+    #[error(transparent)]
+    Model(#[from] registry::LoadError),
+    /// An iceoryx2 resource could not be created.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    /// The configuration is unusable.
+    #[error("configuration: {0}")]
+    Config(String),
+}
+
+/// Serves until SIGINT or SIGTERM.
+pub fn run(config: &Config) -> Result<(), ServeError> {
+    run_until(config, Arc::new(AtomicBool::new(false)))
+}

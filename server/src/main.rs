@@ -1,0 +1,88 @@
+//! `srpo-server`: thin binary over [`srpo_server::run`].
+#![forbid(unsafe_code)]
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::Parser;
+use srpo_policy::Kernel;
+use srpo_server::{Config, WaitMode};
+
+/// Serve an SRPO policy to controller processes over iceoryx2 shared memory.
+///
+/// Loads the highest valid model version in --models, then answers action requests on the
+/// iceoryx2 service --service until SIGINT or SIGTERM. Invalid requests (wrong length, NaN,
+/// unknown protocol, expired deadline) get an error status; the server never stops on bad
+/// input. Logs go to stderr (RUST_LOG=debug shows every rejected request).
+#[derive(Debug, Parser)]
+#[command(name = "srpo-server", version, about, long_about)]
+struct Args {
+    /// Directory of model files (`srpo-model import` or `srpo-train` write them).
+    #[arg(long, env = "SRPO_MODELS")]
+    models: PathBuf,
+    /// iceoryx2 service name that clients connect to.
+    #[arg(long, env = "SRPO_SERVICE", default_value = "srpo/policy")]
+    service: String,
+    /// spin: busy-poll for the lowest latency (burns a core; give it a dedicated one).
+    /// block: sleep on iceoryx2 events, no CPU while idle.
+    #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
+    wait: String,
+    /// Pin the serving thread to this CPU (Linux).
+    #[arg(long)]
+    pin_cpu: Option<usize>,
+    /// Most clients at once (sizes the shared memory).
+    #[arg(long, default_value_t = 32)]
+    max_clients: usize,
+    /// Interval between dead-client cleanups, ms.
+    #[arg(long, default_value_t = 250)]
+    cleanup_ms: u64,
+    /// Interval between stats log lines, s (0: never).
+    #[arg(long, default_value_t = 10)]
+    stats_secs: u64,
+    /// Log as JSON lines instead of human-readable text.
+    #[arg(long)]
+    log_json: bool,
+    /// Forward kernel (auto: the fastest this CPU supports).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "avx512", "avx2", "portable"])]
+    kernel: String,
+    /// iceoryx2 domain: only clients with the same domain see this server.
+    #[arg(long, env = "SRPO_DOMAIN")]
+    domain: Option<String>,
+    /// iceoryx2 root directory for its files (default: iceoryx2's own).
+    #[arg(long, env = "SRPO_IOX_ROOT")]
+    iox_root: Option<PathBuf>,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if args.log_json {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+    let config = Config {
+        wait: WaitMode::from_name(&args.wait).unwrap_or(WaitMode::Block),
+        pin_cpu: args.pin_cpu,
+        max_clients: args.max_clients,
+        cleanup_interval: Duration::from_millis(args.cleanup_ms.max(1)),
+        stats_interval: (args.stats_secs > 0).then(|| Duration::from_secs(args.stats_secs)),
+        domain: args.domain,
+        iox_root: args.iox_root,
+        kernel: Kernel::from_name(&args.kernel),
+        ..Config::new(args.models, args.service)
+    };
+    match srpo_server::run(&config) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e}");
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

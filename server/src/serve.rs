@@ -1,0 +1,430 @@
+//! The request loop: iceoryx2 ports, validation, the forward pass, spin and block waiting.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use srpo_wire::{
+    MAX_ACT, MAX_OBS, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames,
+    Status, StatusRequest, WaitMode, attr, iceoryx_config, unix_now_ns,
+};
+
+use crate::registry::{Registry, load_newest};
+use crate::stats::Stats;
+use crate::{Config, ServeError};
+
+type PolicyServer = Server<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>;
+type StatusServer = Server<ipc::Service, StatusRequest, (), ServerStatus, ()>;
+type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    [f32],
+    RequestHeader,
+    PolicyResponse,
+    (),
+>;
+
+fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
+    move |e| ServeError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// How often the spin loop looks at the clock for housekeeping.
+const SPIN_CHECK_EVERY: u32 = 1024;
+/// Housekeeping period: status requests, stop flag, signals.
+const TICK: Duration = Duration::from_millis(10);
+
+struct State {
+    registry: Registry,
+    stats: Stats,
+    obs_dim: usize,
+    act_dim: usize,
+    wait: WaitMode,
+    policy_service: PolicyService,
+    server: PolicyServer,
+    status_server: StatusServer,
+    wake_clients: Notifier<ipc::Service>,
+    wake_clients_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    last_cleanup: Instant,
+    cleanup_interval: Duration,
+    stats_interval: Option<Duration>,
+}
+
+impl State {
+    /// Answers one policy request if one is waiting; returns whether it did.
+    fn serve_one(&mut self) -> bool {
+        let active = match self.server.receive() {
+            Ok(Some(a)) => a,
+            Ok(None) => return false,
+            Err(e) => {
+                tracing::warn!(error = ?e, "receiving a request failed");
+                return false;
+            }
+        };
+        let t0 = Instant::now();
+        let header = *active.user_header();
+        let obs: &[f32] = active.payload();
+        let served = self.registry.current();
+        let mut response = PolicyResponse {
+            seq: header.seq,
+            model_version: served.version,
+            ..PolicyResponse::default()
+        };
+        let status = if header.protocol != PROTOCOL_VERSION {
+            Status::BadProtocol
+        } else if obs.len() != self.obs_dim {
+            Status::WrongObsLen
+        } else if !obs.iter().all(|v| v.is_finite()) {
+            Status::NonFinite
+        } else if header.deadline_unix_ns != 0 && unix_now_ns() > header.deadline_unix_ns {
+            Status::DeadlineExpired
+        } else {
+            match served.policy.act(obs, &mut response.action[..self.act_dim]) {
+                Ok(()) => {
+                    response.act_len = self.act_dim as u32;
+                    Status::Ok
+                }
+                // sizes were checked above; stay defensive rather than panic
+                Err(_) => Status::WrongObsLen,
+            }
+        };
+        if status != Status::Ok {
+            tracing::debug!(
+                seq = header.seq,
+                status = status.name(),
+                protocol = header.protocol,
+                obs_len = obs.len(),
+                "rejected request"
+            );
+        }
+        response.status = status as u32;
+        response.compute_ns = t0.elapsed().as_nanos() as u64;
+        // a failed send means the client died mid-request: its answer has nowhere to go
+        match active.loan_uninit() {
+            Ok(r) => {
+                if let Err(e) = r.write_payload(response).send() {
+                    tracing::debug!(error = ?e, seq = header.seq, "response not delivered");
+                }
+            }
+            Err(e) => tracing::debug!(error = ?e, seq = header.seq, "no response slot"),
+        }
+        self.stats.record(status, t0.elapsed().as_nanos() as u64);
+        true
+    }
+
+    /// Drains the policy queue; wakes blocking clients once if anything was answered.
+    fn serve_all(&mut self) -> usize {
+        let mut n = 0;
+        while self.serve_one() {
+            n += 1;
+            self.notify_clients();
+        }
+        n
+    }
+
+    fn notify_clients(&self) {
+        if self
+            .wake_clients_service
+            .dynamic_config()
+            .number_of_listeners()
+            > 0
+            && let Err(e) = self.wake_clients.notify()
+        {
+            tracing::debug!(error = ?e, "waking clients failed");
+        }
+    }
+
+    fn serve_status(&mut self) {
+        loop {
+            let active = match self.status_server.receive() {
+                Ok(Some(a)) => a,
+                Ok(None) => return,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "receiving a status request failed");
+                    return;
+                }
+            };
+            let status = ServerStatus {
+                protocol: PROTOCOL_VERSION,
+                wait_mode: match self.wait {
+                    WaitMode::Spin => 0,
+                    WaitMode::Block => 1,
+                },
+                model_version: self.registry.current().version,
+                obs_dim: self.obs_dim as u32,
+                act_dim: self.act_dim as u32,
+                uptime_ns: self.stats.uptime().as_nanos() as u64,
+                requests: self.stats.requests,
+                errors: self.stats.total_errors(),
+                errors_bad_protocol: self.stats.errors(Status::BadProtocol),
+                errors_wrong_obs_len: self.stats.errors(Status::WrongObsLen),
+                errors_non_finite: self.stats.errors(Status::NonFinite),
+                errors_deadline: self.stats.errors(Status::DeadlineExpired),
+                clients: self.policy_service.dynamic_config().number_of_clients() as u64,
+                p50_ns: self.stats.quantile_ns(0.5),
+                p99_ns: self.stats.quantile_ns(0.99),
+                p999_ns: self.stats.quantile_ns(0.999),
+            };
+            if let Err(e) = active.send_copy(status) {
+                tracing::debug!(error = ?e, "status response not delivered");
+            }
+            self.notify_clients();
+        }
+    }
+
+    /// Periodic work off the request path: dead-client cleanup, status, stats.
+    fn housekeeping(&mut self, node: &Node<ipc::Service>) {
+        self.serve_status();
+        if self.last_cleanup.elapsed() >= self.cleanup_interval {
+            let state = node.try_cleanup_dead_nodes();
+            if state.cleanups > 0 || state.failed_cleanups > 0 {
+                tracing::info!(
+                    cleaned = state.cleanups,
+                    failed = state.failed_cleanups,
+                    clients = self.policy_service.dynamic_config().number_of_clients(),
+                    "removed dead nodes"
+                );
+            }
+            self.last_cleanup = Instant::now();
+        }
+        if let Some(every) = self.stats_interval {
+            let clients = self.policy_service.dynamic_config().number_of_clients();
+            self.stats
+                .maybe_report(every, self.registry.current().version, clients);
+        }
+    }
+}
+
+/// Serves until SIGINT/SIGTERM or until `stop` is set.
+pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeError> {
+    let served = load_newest(&config.models, config.kernel)?;
+    let (obs_dim, act_dim) = (served.policy.obs_dim(), served.policy.act_dim());
+    if act_dim > MAX_ACT || obs_dim > MAX_OBS {
+        return Err(ServeError::Config(format!(
+            "model {} has obs_dim {obs_dim} / act_dim {act_dim}; the wire protocol carries at most {MAX_OBS} / {MAX_ACT}",
+            served.path.display()
+        )));
+    }
+    tracing::info!(
+        file = %served.path.display(),
+        model_version = served.version,
+        obs_dim,
+        act_dim,
+        kernel = %served.policy.kernel(),
+        "loaded model"
+    );
+    let iox = iceoryx_config(config.domain.as_deref(), config.iox_root.as_deref())
+        .map_err(ServeError::Config)?;
+    let node = NodeBuilder::new()
+        .name(&"srpo-server".try_into().map_err(ipc("node name"))?)
+        .config(&iox)
+        .create::<ipc::Service>()
+        .map_err(ipc("creating the node"))?;
+    let names = ServiceNames::new(&config.service);
+    let name = |s: &str| -> Result<ServiceName, ServeError> {
+        s.try_into()
+            .map_err(|e| ServeError::Config(format!("service name {s:?}: {e:?}")))
+    };
+    let attrs = AttributeVerifier::new()
+        .require(
+            &attr::OBS_DIM.try_into().map_err(ipc("attribute key"))?,
+            &obs_dim
+                .to_string()
+                .as_str()
+                .try_into()
+                .map_err(ipc("attribute value"))?,
+        )
+        .and_then(|v| {
+            v.require(
+                &attr::ACT_DIM.try_into().expect("constant attribute key"),
+                &act_dim
+                    .to_string()
+                    .as_str()
+                    .try_into()
+                    .expect("short attribute value"),
+            )
+        })
+        .and_then(|v| {
+            v.require(
+                &attr::PROTOCOL.try_into().expect("constant attribute key"),
+                &PROTOCOL_VERSION
+                    .to_string()
+                    .as_str()
+                    .try_into()
+                    .expect("short attribute value"),
+            )
+        })
+        .map_err(ipc("attributes"))?;
+    let policy_service = node
+        .service_builder(&name(&names.policy)?)
+        .request_response::<[f32], PolicyResponse>()
+        .request_user_header::<RequestHeader>()
+        .max_clients(config.max_clients)
+        .max_servers(2)
+        .max_nodes(config.max_clients + 8)
+        .max_active_requests_per_client(2)
+        .max_loaned_requests(2)
+        .max_response_buffer_size(2)
+        .enable_fire_and_forget_requests(false)
+        .open_or_create_with_attributes(&attrs)
+        .map_err(|e| {
+            ServeError::Ipc(format!(
+                "opening service {:?} (a service of that name with other dims or another protocol may still be held by clients): {e:?}",
+                names.policy
+            ))
+        })?;
+    let server = policy_service
+        .server_builder()
+        .create()
+        .map_err(ipc("creating the policy server port"))?;
+    let status_service = node
+        .service_builder(&name(&names.status)?)
+        .request_response::<StatusRequest, ServerStatus>()
+        .max_clients(config.max_clients)
+        .max_servers(2)
+        .max_nodes(config.max_clients + 8)
+        .open_or_create()
+        .map_err(ipc("opening the status service"))?;
+    let status_server = status_service
+        .server_builder()
+        .create()
+        .map_err(ipc("creating the status server port"))?;
+    let wake_server_service = node
+        .service_builder(&name(&names.wake_server)?)
+        .event()
+        .max_notifiers(config.max_clients + 8)
+        .max_listeners(4)
+        .max_nodes(config.max_clients + 8)
+        .open_or_create()
+        .map_err(ipc("opening the wake-server event"))?;
+    let wake_clients_service = node
+        .service_builder(&name(&names.wake_clients)?)
+        .event()
+        .max_listeners(config.max_clients + 8)
+        .max_notifiers(4)
+        .max_nodes(config.max_clients + 8)
+        .open_or_create()
+        .map_err(ipc("opening the wake-clients event"))?;
+    let wake_clients = wake_clients_service
+        .notifier_builder()
+        .create()
+        .map_err(ipc("creating the wake-clients notifier"))?;
+    let mut state = State {
+        registry: crate::registry::Registry::new(served),
+        stats: Stats::new(),
+        obs_dim,
+        act_dim,
+        wait: config.wait,
+        policy_service,
+        server,
+        status_server,
+        wake_clients,
+        wake_clients_service,
+        last_cleanup: Instant::now(),
+        cleanup_interval: config.cleanup_interval,
+        stats_interval: config.stats_interval,
+    };
+    if let Some(cpu) = config.pin_cpu {
+        pin_to(cpu);
+    }
+    tracing::info!(service = %config.service, wait = config.wait.name(), max_clients = config.max_clients, "serving");
+    match config.wait {
+        WaitMode::Spin => spin_loop(&node, &mut state, &stop),
+        WaitMode::Block => {
+            let listener = wake_server_service
+                .listener_builder()
+                .create()
+                .map_err(ipc("creating the wake-server listener"))?;
+            block_loop(&node, &mut state, &listener, &stop)
+        }
+    }?;
+    tracing::info!(
+        requests = state.stats.requests,
+        errors = state.stats.total_errors(),
+        "stopped"
+    );
+    Ok(())
+}
+
+fn spin_loop(
+    node: &Node<ipc::Service>,
+    s: &mut State,
+    stop: &AtomicBool,
+) -> Result<(), ServeError> {
+    let mut last_tick = Instant::now();
+    let mut n: u32 = 0;
+    loop {
+        if s.serve_all() == 0 {
+            core::hint::spin_loop();
+        }
+        n = n.wrapping_add(1);
+        if n.is_multiple_of(SPIN_CHECK_EVERY) && last_tick.elapsed() >= TICK {
+            s.housekeeping(node);
+            // node.wait returns an error once SIGINT/SIGTERM arrived
+            if stop.load(Ordering::Relaxed) || node.wait(Duration::ZERO).is_err() {
+                return Ok(());
+            }
+            last_tick = Instant::now();
+        }
+    }
+}
+
+fn block_loop(
+    node: &Node<ipc::Service>,
+    s: &mut State,
+    listener: &Listener<ipc::Service>,
+    stop: &AtomicBool,
+) -> Result<(), ServeError> {
+    let waitset = WaitSetBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(ipc("creating the waitset"))?;
+    let wake = waitset
+        .attach_notification(listener)
+        .map_err(ipc("attaching the listener"))?;
+    let tick = waitset
+        .attach_interval(TICK)
+        .map_err(ipc("attaching the interval"))?;
+    loop {
+        let result = waitset
+            .wait_and_process_once(|id| {
+                if id.has_event_from(&wake) {
+                    // consume the wake-ups before draining, so none is lost
+                    let _ = listener.try_wait(|_| {});
+                    s.serve_all();
+                    s.serve_status();
+                } else if id.has_event_from(&tick) {
+                    s.serve_all();
+                    s.housekeeping(node);
+                }
+                CallbackProgression::Continue
+            })
+            .map_err(ipc("waiting"))?;
+        match result {
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => return Ok(()),
+            _ if stop.load(Ordering::Relaxed) => return Ok(()),
+            _ => {}
+        }
+    }
+}
+
+#[cfg(target_os = "linux")]
+fn pin_to(cpu: usize) {
+    match core_affinity::get_core_ids()
+        .and_then(|ids| ids.into_iter().find(|c| c.id == cpu))
+        .map(core_affinity::set_for_current)
+    {
+        Some(true) => tracing::info!(cpu, "pinned the serving thread"),
+        _ => tracing::warn!(cpu, "could not pin the serving thread; running unpinned"),
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn pin_to(cpu: usize) {
+    tracing::warn!(
+        cpu,
+        "CPU pinning is only supported on Linux; running unpinned"
+    );
+}

@@ -1,0 +1,319 @@
+//! The wire protocol between `srpo-server` and its clients, defined once.
+//!
+//! Request-response over iceoryx2 shared memory:
+//! - request: a [`RequestHeader`] (user header) and the observation as an `[f32]` slice;
+//! - response: a fixed-size [`PolicyResponse`] (status, model version, action, compute time).
+//!
+//! The protocol version is part of every type name (`srpo.*.v1`), so iceoryx2 itself refuses a
+//! client of another protocol at open time; the header's `protocol` field is checked again per
+//! request. Static facts (observation and action widths) are service attributes, so a client
+//! with the wrong dims fails at connect time.
+//!
+//! Services of one server named `NAME` (see [`ServiceNames`]):
+//! - `NAME` — request-response, the policy;
+//! - `NAME/status` — request-response, [`StatusRequest`] → [`ServerStatus`];
+//! - `NAME/wake-server`, `NAME/wake-clients` — events for blocking waits.
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use iceoryx2::prelude::*;
+
+/// The protocol this crate speaks.
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Largest action the response carries.
+pub const MAX_ACT: usize = 64;
+/// Largest observation a request may carry.
+pub const MAX_OBS: usize = 65_536;
+
+/// Service attribute keys.
+pub mod attr {
+    /// Observation width of the served model.
+    pub const OBS_DIM: &str = "srpo.obs_dim";
+    /// Action width of the served model.
+    pub const ACT_DIM: &str = "srpo.act_dim";
+    /// [`super::PROTOCOL_VERSION`].
+    pub const PROTOCOL: &str = "srpo.protocol";
+}
+
+/// Request user header; the observation follows as the `[f32]` payload.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("srpo.RequestHeader.v1")]
+#[repr(C)]
+pub struct RequestHeader {
+    /// Must be [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// Reserved, zero.
+    pub flags: u32,
+    /// Client-chosen sequence number, echoed in the response.
+    pub seq: u64,
+    /// Absolute deadline in ns since the Unix epoch (CLOCK_REALTIME); 0 means none. A request
+    /// the server receives after its deadline is answered [`Status::DeadlineExpired`].
+    pub deadline_unix_ns: u64,
+}
+
+/// The server's answer to one request.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("srpo.PolicyResponse.v1")]
+#[repr(C)]
+pub struct PolicyResponse {
+    /// The request's sequence number.
+    pub seq: u64,
+    /// Version of the model that computed the action (0 if none did).
+    pub model_version: u64,
+    /// Server-side time from receive to send, ns.
+    pub compute_ns: u64,
+    /// A [`Status`] code.
+    pub status: u32,
+    /// Valid entries of `action`.
+    pub act_len: u32,
+    /// The action, `act_len` values.
+    pub action: [f32; MAX_ACT],
+}
+
+impl Default for PolicyResponse {
+    fn default() -> Self {
+        PolicyResponse {
+            seq: 0,
+            model_version: 0,
+            compute_ns: 0,
+            status: Status::Ok as u32,
+            act_len: 0,
+            action: [0.0; MAX_ACT],
+        }
+    }
+}
+
+impl PolicyResponse {
+    /// The valid part of the action.
+    pub fn action(&self) -> &[f32] {
+        &self.action[..(self.act_len as usize).min(MAX_ACT)]
+    }
+}
+
+/// Outcome of one request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum Status {
+    /// The action is valid.
+    Ok = 0,
+    /// `protocol` is not [`PROTOCOL_VERSION`].
+    BadProtocol = 1,
+    /// The observation's length is not the model's `obs_dim`.
+    WrongObsLen = 2,
+    /// The observation holds NaN or infinity.
+    NonFinite = 3,
+    /// The request arrived after its deadline.
+    DeadlineExpired = 4,
+    /// A status code this client does not know (a newer server).
+    Unknown = u32::MAX,
+}
+
+impl Status {
+    /// Decodes a wire value.
+    pub fn from_u32(v: u32) -> Status {
+        match v {
+            0 => Status::Ok,
+            1 => Status::BadProtocol,
+            2 => Status::WrongObsLen,
+            3 => Status::NonFinite,
+            4 => Status::DeadlineExpired,
+            _ => Status::Unknown,
+        }
+    }
+
+    /// A short name for logs and counters.
+    pub fn name(self) -> &'static str {
+        match self {
+            Status::Ok => "ok",
+            Status::BadProtocol => "bad_protocol",
+            Status::WrongObsLen => "wrong_obs_len",
+            Status::NonFinite => "non_finite",
+            Status::DeadlineExpired => "deadline_expired",
+            Status::Unknown => "unknown",
+        }
+    }
+}
+
+/// Request of the status service.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("srpo.StatusRequest.v1")]
+#[repr(C)]
+pub struct StatusRequest {
+    /// Must be [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// Reserved, zero.
+    pub flags: u32,
+}
+
+/// What the server reports about itself.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("srpo.ServerStatus.v1")]
+#[repr(C)]
+pub struct ServerStatus {
+    /// The server's [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// 0 spin, 1 block.
+    pub wait_mode: u32,
+    /// Version of the model being served.
+    pub model_version: u64,
+    /// Observation width.
+    pub obs_dim: u32,
+    /// Action width.
+    pub act_dim: u32,
+    /// Time since the server started, ns.
+    pub uptime_ns: u64,
+    /// Requests answered (all statuses).
+    pub requests: u64,
+    /// Requests answered with an error status.
+    pub errors: u64,
+    /// Of which [`Status::BadProtocol`].
+    pub errors_bad_protocol: u64,
+    /// Of which [`Status::WrongObsLen`].
+    pub errors_wrong_obs_len: u64,
+    /// Of which [`Status::NonFinite`].
+    pub errors_non_finite: u64,
+    /// Of which [`Status::DeadlineExpired`].
+    pub errors_deadline: u64,
+    /// Clients connected to the policy service.
+    pub clients: u64,
+    /// Median server-side service time, ns.
+    pub p50_ns: u64,
+    /// 99th percentile service time, ns.
+    pub p99_ns: u64,
+    /// 99.9th percentile service time, ns.
+    pub p999_ns: u64,
+}
+
+/// How a process waits for the other side.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum WaitMode {
+    /// Busy-poll: lowest latency, burns a core.
+    Spin,
+    /// Block on iceoryx2 events: no CPU while idle.
+    Block,
+}
+
+impl WaitMode {
+    /// Parses `spin` or `block`.
+    pub fn from_name(s: &str) -> Option<WaitMode> {
+        match s {
+            "spin" => Some(WaitMode::Spin),
+            "block" => Some(WaitMode::Block),
+            _ => None,
+        }
+    }
+    /// `spin` or `block`.
+    pub fn name(self) -> &'static str {
+        match self {
+            WaitMode::Spin => "spin",
+            WaitMode::Block => "block",
+        }
+    }
+}
+
+/// The iceoryx2 service names of a server called `base`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceNames {
+    /// The policy request-response service.
+    pub policy: String,
+    /// The status request-response service.
+    pub status: String,
+    /// Event: clients wake a blocking server.
+    pub wake_server: String,
+    /// Event: the server wakes blocking clients.
+    pub wake_clients: String,
+}
+
+impl ServiceNames {
+    /// The names for `base`.
+    pub fn new(base: &str) -> Self {
+        ServiceNames {
+            policy: base.to_string(),
+            status: format!("{base}/status"),
+            wake_server: format!("{base}/wake-server"),
+            wake_clients: format!("{base}/wake-clients"),
+        }
+    }
+}
+
+/// An iceoryx2 configuration for a *domain*: processes in different domains never see each
+/// other's services (iceoryx2's file prefix), and `root` relocates its files (tests use a
+/// private directory). `None` keeps iceoryx2's defaults.
+pub fn iceoryx_config(
+    domain: Option<&str>,
+    root: Option<&std::path::Path>,
+) -> Result<Config, String> {
+    let mut config = Config::default();
+    if let Some(d) = domain {
+        config.global.prefix = format!("srpo_{d}_")
+            .as_str()
+            .try_into()
+            .map_err(|e| format!("domain {d:?} is not a valid iceoryx2 prefix: {e:?}"))?;
+    }
+    if let Some(r) = root {
+        let mut s = r.display().to_string();
+        if !s.ends_with('/') {
+            s.push('/');
+        }
+        let path = iceoryx2::prelude::Path::new(s.as_bytes())
+            .map_err(|e| format!("root {s:?} is not a valid iceoryx2 path: {e:?}"))?;
+        config.global.set_root_path(&path);
+    }
+    Ok(config)
+}
+
+/// Now, in ns since the Unix epoch (the clock of [`RequestHeader::deadline_unix_ns`]).
+pub fn unix_now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::mem::{align_of, offset_of, size_of};
+
+    use super::*;
+
+    /// The Python ctypes mirror depends on these exact layouts.
+    #[test]
+    fn layouts_are_pinned() {
+        assert_eq!(
+            (size_of::<RequestHeader>(), align_of::<RequestHeader>()),
+            (24, 8)
+        );
+        assert_eq!(offset_of!(RequestHeader, seq), 8);
+        assert_eq!(offset_of!(RequestHeader, deadline_unix_ns), 16);
+        assert_eq!(
+            (size_of::<PolicyResponse>(), align_of::<PolicyResponse>()),
+            (32 + 4 * MAX_ACT, 8)
+        );
+        assert_eq!(offset_of!(PolicyResponse, status), 24);
+        assert_eq!(offset_of!(PolicyResponse, act_len), 28);
+        assert_eq!(offset_of!(PolicyResponse, action), 32);
+        assert_eq!(
+            (size_of::<StatusRequest>(), align_of::<StatusRequest>()),
+            (8, 4)
+        );
+        assert_eq!(
+            (size_of::<ServerStatus>(), align_of::<ServerStatus>()),
+            (112, 8)
+        );
+    }
+
+    #[test]
+    fn status_codes_round_trip() {
+        for s in [
+            Status::Ok,
+            Status::BadProtocol,
+            Status::WrongObsLen,
+            Status::NonFinite,
+            Status::DeadlineExpired,
+        ] {
+            assert_eq!(Status::from_u32(s as u32), s);
+        }
+        assert_eq!(Status::from_u32(77), Status::Unknown);
+    }
+}
