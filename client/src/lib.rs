@@ -353,7 +353,7 @@ impl PolicyClient {
 
     /// One action for `obs`, written into `action` (`act_dim` values); no allocation.
     pub fn act_into(&mut self, obs: &[f32], action: &mut [f32]) -> Result<Answer, ClientError> {
-        self.request(obs, PROTOCOL_VERSION, 0, action)
+        self.request(obs, PROTOCOL_VERSION, 0, true, action)
     }
 
     /// Like [`act_into`](Self::act_into), with an absolute deadline (ns since the Unix epoch)
@@ -364,7 +364,7 @@ impl PolicyClient {
         deadline_unix_ns: u64,
         action: &mut [f32],
     ) -> Result<Answer, ClientError> {
-        self.request(obs, PROTOCOL_VERSION, deadline_unix_ns, action)
+        self.request(obs, PROTOCOL_VERSION, deadline_unix_ns, true, action)
     }
 
     /// Sends a request exactly as given, without the client-side checks: for tests of the
@@ -376,7 +376,7 @@ impl PolicyClient {
         protocol: u32,
         action: &mut [f32],
     ) -> Result<Answer, ClientError> {
-        self.request(obs, protocol, 0, action)
+        self.request(obs, protocol, 0, false, action)
     }
 
     fn request(
@@ -384,9 +384,9 @@ impl PolicyClient {
         obs: &[f32],
         protocol: u32,
         deadline_unix_ns: u64,
+        checked: bool,
         action: &mut [f32],
     ) -> Result<Answer, ClientError> {
-        let checked = protocol == PROTOCOL_VERSION;
         self.connection()?;
         if checked && obs.len() != self.obs_dim {
             return Err(ClientError::DimMismatch {

@@ -2,6 +2,8 @@
 //! and small generated models. Nothing here reads `../shared`.
 #![forbid(unsafe_code)]
 
+pub mod procs;
+
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 

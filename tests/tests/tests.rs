@@ -8,3 +8,6 @@ mod golden;
 mod no_alloc;
 /// Write → read round trips and the atomic writer.
 mod roundtrip;
+/// The server as a child process with real clients: correctness under load, bad input,
+/// killed clients and servers, shutdown.
+mod serving;

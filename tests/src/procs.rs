@@ -1,0 +1,203 @@
+//! Real processes for end-to-end tests: the workspace's binaries, an isolated iceoryx2
+//! domain per test, and children that are always killed and reaped.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use srpo_client::{ClientOptions, PolicyClient, WaitMode};
+
+static BUILT: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+/// Path of a workspace binary, built (once per test process) in this test's profile if
+/// `cargo test` has not built it already.
+pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap_or_else(|e| panic!("current_exe: {e}"));
+    // target/<profile>/deps/<test-binary>
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .unwrap_or_else(|| panic!("unexpected test binary location {}", exe.display()))
+        .to_path_buf();
+    let path = profile_dir.join(bin);
+    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    if !built.iter().any(|b| b == bin) {
+        let release = profile_dir.file_name().is_some_and(|n| n == "release");
+        let mut cmd = Command::new(env!("CARGO"));
+        cmd.args(["build", "--quiet", "-p", package, "--bin", bin]);
+        if release {
+            cmd.arg("--release");
+        }
+        let status = cmd
+            .status()
+            .unwrap_or_else(|e| panic!("running cargo build: {e}"));
+        assert!(
+            status.success(),
+            "cargo build -p {package} --bin {bin} failed"
+        );
+        built.push(bin.to_string());
+    }
+    path
+}
+
+/// A private iceoryx2 domain and root directory: tests never see each other's services.
+#[derive(Debug)]
+pub struct IoxEnv {
+    /// The domain name.
+    pub domain: String,
+    root: tempfile::TempDir,
+}
+
+impl IoxEnv {
+    /// A fresh domain.
+    pub fn new(tag: &str) -> Self {
+        static N: AtomicU32 = AtomicU32::new(0);
+        let domain = format!(
+            "{tag}{}x{}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        );
+        let root = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        IoxEnv { domain, root }
+    }
+    /// The iceoryx2 root directory.
+    pub fn root(&self) -> &Path {
+        self.root.path()
+    }
+    /// `--domain D --iox-root R` for the workspace's binaries.
+    pub fn args(&self) -> Vec<String> {
+        vec![
+            "--domain".into(),
+            self.domain.clone(),
+            "--iox-root".into(),
+            self.root().display().to_string(),
+        ]
+    }
+    /// Client options in this domain.
+    pub fn client_options(&self, wait: WaitMode) -> ClientOptions {
+        ClientOptions {
+            wait,
+            domain: Some(self.domain.clone()),
+            iox_root: Some(self.root().to_path_buf()),
+            ..ClientOptions::default()
+        }
+    }
+}
+
+/// A child process that is killed (SIGKILL) and reaped when dropped, so no zombie keeps
+/// iceoryx2 from seeing it dead.
+#[derive(Debug)]
+pub struct Proc {
+    /// The child.
+    pub child: Child,
+    /// What it is, for messages.
+    pub name: String,
+}
+
+impl Proc {
+    /// Spawns `cmd` with stderr captured to `log`.
+    pub fn spawn(name: &str, mut cmd: Command, log: &Path) -> Self {
+        let err = std::fs::File::create(log).unwrap_or_else(|e| panic!("{e}"));
+        cmd.stdout(Stdio::piped()).stderr(err);
+        let child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {name}: {e}"));
+        Proc {
+            child,
+            name: name.to_string(),
+        }
+    }
+
+    /// SIGKILL and reap.
+    pub fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then wait up to `timeout` for a clean exit; returns whether it exited 0.
+    pub fn terminate(&mut self, timeout: Duration) -> bool {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return status.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self.kill9();
+        false
+    }
+
+    /// Waits for exit up to `timeout` (killing it after), returning stdout and success.
+    pub fn finish(mut self, timeout: Duration) -> (bool, String) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => {
+                    let mut out = String::new();
+                    if let Some(mut s) = self.child.stdout.take() {
+                        use std::io::Read;
+                        let _ = s.read_to_string(&mut out);
+                    }
+                    return (status.success(), out);
+                }
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(20))
+                }
+                _ => {
+                    self.kill9();
+                    panic!("{} did not finish within {timeout:?}", self.name);
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.kill9();
+        }
+    }
+}
+
+/// Starts `srpo-server` on `models` in `env`, and waits until it answers status requests.
+pub fn start_server(env: &IoxEnv, models: &Path, service: &str, wait: &str, log: &Path) -> Proc {
+    let mut cmd = Command::new(cargo_bin("srpo-server", "srpo-server"));
+    cmd.arg("--models")
+        .arg(models)
+        .args(["--service", service, "--wait", wait, "--cleanup-ms", "100"])
+        .args(env.args());
+    let mut p = Proc::spawn("srpo-server", cmd, log);
+    wait_for_server(env, service, &mut p, log);
+    p
+}
+
+fn wait_for_server(env: &IoxEnv, service: &str, p: &mut Proc, log: &Path) {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while Instant::now() < deadline {
+        if let Ok(Some(status)) = p.child.try_wait() {
+            panic!(
+                "srpo-server exited early ({status}); log:\n{}",
+                std::fs::read_to_string(log).unwrap_or_default()
+            );
+        }
+        let opts = ClientOptions {
+            connect_timeout: Duration::from_millis(200),
+            ..env.client_options(WaitMode::Spin)
+        };
+        if let Ok(mut c) = PolicyClient::connect(service, &opts)
+            && c.status().is_ok()
+        {
+            return;
+        }
+    }
+    panic!(
+        "srpo-server did not come up; log:\n{}",
+        std::fs::read_to_string(log).unwrap_or_default()
+    );
+}

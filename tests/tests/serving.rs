@@ -1,0 +1,281 @@
+//! `srpo-server` as a child process, real clients, real shared memory, one iceoryx2 domain per
+//! test.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use srpo_client::{ClientError, PolicyClient, Status, WaitMode};
+use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_state_dict};
+use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
+use srpo_policy::Policy;
+use srpo_tests::hopper_dir;
+use srpo_tests::procs::{IoxEnv, Proc, start_server};
+
+/// A model directory holding the hopper fixture as version `version`; returns (dir, file).
+fn model_dir(version: u64) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let src = hopper_dir().join("policy_hopper_seed0.pth");
+    let sd = read_state_dict(&src).unwrap_or_else(|e| panic!("{e}"));
+    let opts = ImportOptions {
+        info: ModelInfo {
+            model_version: version,
+            ..ModelInfo::default()
+        },
+        ..ImportOptions::default()
+    };
+    let m = model_from_state_dict(&src, sd, &opts).unwrap_or_else(|e| panic!("{e}"));
+    let file = dir.path().join(default_file_name(version));
+    m.write_atomic(&file).unwrap_or_else(|e| panic!("{e}"));
+    (dir, file)
+}
+
+fn check_client(
+    env: &IoxEnv,
+    service: &str,
+    model: &Path,
+    n: u64,
+    seed: u64,
+    wait: &str,
+) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_check_client"));
+    cmd.args(["--service", service, "--wait", wait])
+        .arg("--model")
+        .arg(model)
+        .args(["--n", &n.to_string(), "--seed", &seed.to_string()])
+        .args(env.args());
+    cmd
+}
+
+fn logs() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn run_clients(env: &IoxEnv, service: &str, model: &Path, specs: &[(u64, &str)], log: &Path) {
+    let procs: Vec<Proc> = specs
+        .iter()
+        .enumerate()
+        .map(|(i, (n, wait))| {
+            let cmd = check_client(env, service, model, *n, i as u64 + 1, wait);
+            Proc::spawn(
+                &format!("client {i}"),
+                cmd,
+                &log.join(format!("client{i}.log")),
+            )
+        })
+        .collect();
+    for (i, p) in procs.into_iter().enumerate() {
+        let (ok, out) = p.finish(Duration::from_secs(120));
+        let err = std::fs::read_to_string(log.join(format!("client{i}.log"))).unwrap_or_default();
+        assert!(ok, "client {i}: {out} {err}");
+        assert!(
+            out.contains(&format!("\"ok\": {}", specs[i].0)),
+            "client {i}: {out}"
+        );
+        assert!(out.contains("\"wrong\": 0"), "client {i}: {out}");
+    }
+}
+
+#[test]
+fn four_client_processes_get_every_answer_right_in_block_mode() {
+    let env = IoxEnv::new("rr");
+    let (dir, file) = model_dir(3);
+    let log = logs();
+    let _server = start_server(
+        &env,
+        dir.path(),
+        "t/four",
+        "block",
+        &log.path().join("server.log"),
+    );
+    run_clients(&env, "t/four", &file, &[(10_000, "block"); 4], log.path());
+}
+
+#[test]
+fn spinning_server_answers_spinning_and_blocking_clients() {
+    let env = IoxEnv::new("spin");
+    let (dir, file) = model_dir(4);
+    let log = logs();
+    let _server = start_server(
+        &env,
+        dir.path(),
+        "t/spin",
+        "spin",
+        &log.path().join("server.log"),
+    );
+    run_clients(
+        &env,
+        "t/spin",
+        &file,
+        &[(5_000, "spin"), (5_000, "block")],
+        log.path(),
+    );
+}
+
+#[test]
+fn bad_requests_get_typed_errors_and_the_server_keeps_serving() {
+    let env = IoxEnv::new("bad");
+    let (dir, file) = model_dir(5);
+    let log = logs();
+    let _server = start_server(
+        &env,
+        dir.path(),
+        "t/bad",
+        "block",
+        &log.path().join("server.log"),
+    );
+    let mut c = PolicyClient::connect("t/bad", &env.client_options(WaitMode::Block))
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!((c.obs_dim(), c.act_dim()), (11, 3));
+    let mut out = [0.0f32; 3];
+    let good = [0.1f32; 11];
+    let mut nan = good;
+    nan[4] = f32::NAN;
+    let cases: [(&[f32], u32, Status); 4] = [
+        (&[0.1; 5], 1, Status::WrongObsLen),
+        (&[0.1; 12], 1, Status::WrongObsLen),
+        (&nan, 1, Status::NonFinite),
+        (&good, 99, Status::BadProtocol),
+    ];
+    for (obs, protocol, want) in cases {
+        assert_eq!(
+            c.act_unchecked(obs, protocol, &mut out),
+            Err(ClientError::Rejected(want))
+        );
+        // and a good request right after each bad one
+        let a = c.act(&good).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(a.model_version, 5);
+    }
+    assert_eq!(
+        c.act_with_deadline(&good, 1, &mut out),
+        Err(ClientError::Rejected(Status::DeadlineExpired))
+    );
+    // the client refuses wrong dims itself before sending
+    assert!(matches!(
+        c.act(&[0.0; 3]),
+        Err(ClientError::DimMismatch { .. })
+    ));
+    let want = {
+        let m = ModelFile::read(&file).unwrap_or_else(|e| panic!("{e}"));
+        let mut a = [0.0f32; 3];
+        Policy::new(&m.policy)
+            .act(&good, &mut a)
+            .unwrap_or_else(|e| panic!("{e}"));
+        a
+    };
+    let a = c.act(&good).unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        a.values
+            .iter()
+            .zip(&want)
+            .all(|(x, y)| (x - y).abs() <= 1e-6)
+    );
+    let s = c.status().unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(s.errors_wrong_obs_len, 2);
+    assert_eq!(s.errors_non_finite, 1);
+    assert_eq!(s.errors_bad_protocol, 1);
+    assert_eq!(s.errors_deadline, 1);
+    assert_eq!(s.errors, 5);
+    assert_eq!(s.model_version, 5);
+}
+
+#[test]
+fn a_killed_client_does_not_disturb_the_others_and_is_cleaned_up() {
+    let env = IoxEnv::new("kc");
+    let (dir, file) = model_dir(6);
+    let log = logs();
+    let _server = start_server(
+        &env,
+        dir.path(),
+        "t/kc",
+        "block",
+        &log.path().join("server.log"),
+    );
+    let mut observer = PolicyClient::connect("t/kc", &env.client_options(WaitMode::Block))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let mut doomed = Proc::spawn(
+        "doomed client",
+        check_client(&env, "t/kc", &file, 10_000_000, 9, "block"),
+        &log.path().join("doomed.log"),
+    );
+    let survivor = Proc::spawn(
+        "surviving client",
+        check_client(&env, "t/kc", &file, 5_000, 10, "block"),
+        &log.path().join("survivor.log"),
+    );
+    // let both get going, then kill one mid-stream
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while observer.status().map(|s| s.requests).unwrap_or(0) < 500 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    doomed.kill9();
+    let (ok, out) = survivor.finish(Duration::from_secs(60));
+    assert!(ok && out.contains("\"wrong\": 0"), "{out}");
+    // only the observer is left once the server's periodic cleanup has run
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut clients = u64::MAX;
+    while Instant::now() < deadline {
+        clients = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
+        if clients == 1 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(clients, 1, "dead client still registered");
+}
+
+#[test]
+fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
+    let env = IoxEnv::new("ks");
+    let (dir, file) = model_dir(7);
+    let log = logs();
+    let mut server = start_server(
+        &env,
+        dir.path(),
+        "t/ks",
+        "block",
+        &log.path().join("server1.log"),
+    );
+    let mut cmd = check_client(&env, "t/ks", &file, 20_000, 11, "block");
+    cmd.args(["--retry", "--budget-s", "60"]);
+    let client = Proc::spawn("retrying client", cmd, &log.path().join("client.log"));
+    std::thread::sleep(Duration::from_millis(300));
+    server.kill9();
+    std::thread::sleep(Duration::from_millis(300));
+    let _server2 = start_server(
+        &env,
+        dir.path(),
+        "t/ks",
+        "block",
+        &log.path().join("server2.log"),
+    );
+    let (ok, out) = client.finish(Duration::from_secs(90));
+    let err = std::fs::read_to_string(log.path().join("client.log")).unwrap_or_default();
+    assert!(ok, "{out} {err}");
+    let v: serde_json::Value =
+        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert_eq!(v["ok"], 20_000, "{out}");
+    assert_eq!(v["wrong"], 0, "{out}");
+    // the outage was seen (timeouts or server-gone errors, each retried), not slept through
+    assert!(v["errors"].as_u64().unwrap_or(0) >= 1, "{out}");
+}
+
+#[test]
+fn sigterm_stops_the_server_cleanly() {
+    let env = IoxEnv::new("term");
+    let (dir, _) = model_dir(8);
+    let log = logs();
+    let mut server = start_server(
+        &env,
+        dir.path(),
+        "t/term",
+        "spin",
+        &log.path().join("server.log"),
+    );
+    assert!(
+        server.terminate(Duration::from_secs(10)),
+        "server did not exit 0 on SIGTERM"
+    );
+    let text = std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
+    assert!(text.contains("stopped"), "{text}");
+}
