@@ -228,36 +228,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         s.try_into()
             .map_err(|e| ServeError::Config(format!("service name {s:?}: {e:?}")))
     };
-    let attrs = AttributeVerifier::new()
-        .require(
-            &attr::OBS_DIM.try_into().map_err(ipc("attribute key"))?,
-            &obs_dim
-                .to_string()
-                .as_str()
-                .try_into()
-                .map_err(ipc("attribute value"))?,
-        )
-        .and_then(|v| {
-            v.require(
-                &attr::ACT_DIM.try_into().expect("constant attribute key"),
-                &act_dim
-                    .to_string()
-                    .as_str()
-                    .try_into()
-                    .expect("short attribute value"),
-            )
-        })
-        .and_then(|v| {
-            v.require(
-                &attr::PROTOCOL.try_into().expect("constant attribute key"),
-                &PROTOCOL_VERSION
-                    .to_string()
-                    .as_str()
-                    .try_into()
-                    .expect("short attribute value"),
-            )
-        })
-        .map_err(ipc("attributes"))?;
+    let attrs = policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
     let policy_service = node
         .service_builder(&name(&names.policy)?)
         .request_response::<[f32], PolicyResponse>()

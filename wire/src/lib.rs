@@ -264,6 +264,27 @@ pub fn iceoryx_config(
     Ok(config)
 }
 
+/// The attributes a policy service is created with (and a server re-opening it must match):
+/// observation and action widths and the protocol version.
+pub fn policy_attributes(obs_dim: usize, act_dim: usize) -> Result<AttributeVerifier, String> {
+    let mut v = AttributeVerifier::new();
+    for (key, value) in [
+        (attr::OBS_DIM, obs_dim.to_string()),
+        (attr::ACT_DIM, act_dim.to_string()),
+        (attr::PROTOCOL, PROTOCOL_VERSION.to_string()),
+    ] {
+        let k = key.try_into().map_err(|e| format!("attribute key {key}: {e:?}"))?;
+        let val = value
+            .as_str()
+            .try_into()
+            .map_err(|e| format!("attribute value {value}: {e:?}"))?;
+        v = v
+            .require(&k, &val)
+            .map_err(|e| format!("attribute {key}: {e:?}"))?;
+    }
+    Ok(v)
+}
+
 /// Now, in ns since the Unix epoch (the clock of [`RequestHeader::deadline_unix_ns`]).
 pub fn unix_now_ns() -> u64 {
     SystemTime::now()
