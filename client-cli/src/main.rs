@@ -26,6 +26,9 @@ struct Cli {
     /// spin: busy-poll for the answer (lowest latency); block: sleep until woken.
     #[arg(long, default_value = "block", value_parser = ["spin", "block"], global = true)]
     wait: String,
+    /// Block mode: poll this many µs for the answer before sleeping (0: sleep at once).
+    #[arg(long, default_value_t = 20, global = true)]
+    block_spin_us: u64,
     /// Longest wait for one answer, ms.
     #[arg(long, default_value_t = 1000, global = true)]
     timeout_ms: u64,
@@ -86,6 +89,7 @@ fn run(cli: Cli) -> Result<()> {
         timeout: Duration::from_millis(cli.timeout_ms),
         connect_timeout: Duration::from_millis(cli.connect_timeout_ms),
         wait: WaitMode::from_name(&cli.wait).unwrap_or(WaitMode::Block),
+        block_spin: Duration::from_micros(cli.block_spin_us),
         domain: cli.domain,
         iox_root: cli.iox_root,
     };

@@ -78,6 +78,9 @@ pub struct ClientOptions {
     pub connect_timeout: Duration,
     /// Spin (lowest latency) or block (no CPU while waiting) for answers.
     pub wait: WaitMode,
+    /// In block mode, poll this long for the answer before sleeping: the server usually
+    /// answers within microseconds, and a sleep costs a wake-up. Zero sleeps at once.
+    pub block_spin: Duration,
     /// iceoryx2 domain; must match the server's.
     pub domain: Option<String>,
     /// iceoryx2 root directory; must match the server's.
@@ -90,6 +93,7 @@ impl Default for ClientOptions {
             timeout: Duration::from_secs(1),
             connect_timeout: Duration::from_secs(5),
             wait: WaitMode::Block,
+            block_spin: Duration::from_micros(20),
             domain: None,
             iox_root: None,
         }
@@ -404,7 +408,7 @@ impl PolicyClient {
         }
         self.seq += 1;
         let seq = self.seq;
-        let timeout = self.opts.timeout;
+        let (timeout, block_spin) = (self.opts.timeout, self.opts.block_spin);
         let conn = self.connection()?;
         let mut req = conn
             .port
@@ -434,6 +438,7 @@ impl PolicyClient {
                 Err(e) => return Err(ClientError::Ipc(format!("receiving: {e:?}"))),
             }
             match &conn.wake_me {
+                Some(_) if start.elapsed() < block_spin => core::hint::spin_loop(),
                 Some(listener) => {
                     let left = timeout.saturating_sub(start.elapsed());
                     if left.is_zero() {

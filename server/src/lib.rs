@@ -31,6 +31,10 @@ pub struct Config {
     pub service: String,
     /// How the server waits for requests.
     pub wait: WaitMode,
+    /// In block mode, keep polling this long after the last request before sleeping again:
+    /// a controller's next request usually arrives within microseconds, and catching it
+    /// awake saves a wake-up. Zero blocks right away. No CPU is used while idle either way.
+    pub block_spin: Duration,
     /// Pin the serving thread to this CPU (Linux).
     pub pin_cpu: Option<usize>,
     /// Most clients at once.
@@ -54,6 +58,7 @@ impl Config {
             models: models.into(),
             service: service.into(),
             wait: WaitMode::Block,
+            block_spin: Duration::from_micros(50),
             pin_cpu: None,
             max_clients: 32,
             cleanup_interval: Duration::from_millis(250),

@@ -28,6 +28,10 @@ struct Args {
     /// block: sleep on iceoryx2 events, no CPU while idle.
     #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
     wait: String,
+    /// Block mode: keep polling this many µs after the last request before sleeping again
+    /// (catches a control loop's next request awake; 0 sleeps at once; idle costs nothing).
+    #[arg(long, default_value_t = 50)]
+    block_spin_us: u64,
     /// Pin the serving thread to this CPU (Linux).
     #[arg(long)]
     pin_cpu: Option<usize>,
@@ -68,6 +72,7 @@ fn main() -> ExitCode {
     }
     let config = Config {
         wait: WaitMode::from_name(&args.wait).unwrap_or(WaitMode::Block),
+        block_spin: Duration::from_micros(args.block_spin_us),
         pin_cpu: args.pin_cpu,
         max_clients: args.max_clients,
         cleanup_interval: Duration::from_millis(args.cleanup_ms.max(1)),

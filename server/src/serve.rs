@@ -11,7 +11,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use srpo_wire::{
     MAX_ACT, MAX_OBS, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames,
-    Status, StatusRequest, WaitMode, attr, iceoryx_config, unix_now_ns,
+    Status, StatusRequest, WaitMode, iceoryx_config, policy_attributes, unix_now_ns,
 };
 
 use crate::registry::{Registry, load_newest};
@@ -309,7 +309,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 .listener_builder()
                 .create()
                 .map_err(ipc("creating the wake-server listener"))?;
-            block_loop(&node, &mut state, &listener, &stop)
+            block_loop(&node, &mut state, &listener, config.block_spin, &stop)
         }
     }?;
     tracing::info!(
@@ -347,6 +347,7 @@ fn block_loop(
     node: &Node<ipc::Service>,
     s: &mut State,
     listener: &Listener<ipc::Service>,
+    spin: Duration,
     stop: &AtomicBool,
 ) -> Result<(), ServeError> {
     let waitset = WaitSetBuilder::new()
@@ -366,6 +367,15 @@ fn block_loop(
                     let _ = listener.try_wait(|_| {});
                     s.serve_all();
                     s.serve_status();
+                    // stay awake briefly: the next request of a control loop is often close
+                    let mut last = Instant::now();
+                    while last.elapsed() < spin {
+                        if s.serve_all() > 0 {
+                            last = Instant::now();
+                        } else {
+                            core::hint::spin_loop();
+                        }
+                    }
                 } else if id.has_event_from(&tick) {
                     s.serve_all();
                     s.housekeeping(node);

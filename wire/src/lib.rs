@@ -273,7 +273,9 @@ pub fn policy_attributes(obs_dim: usize, act_dim: usize) -> Result<AttributeVeri
         (attr::ACT_DIM, act_dim.to_string()),
         (attr::PROTOCOL, PROTOCOL_VERSION.to_string()),
     ] {
-        let k = key.try_into().map_err(|e| format!("attribute key {key}: {e:?}"))?;
+        let k = key
+            .try_into()
+            .map_err(|e| format!("attribute key {key}: {e:?}"))?;
         let val = value
             .as_str()
             .try_into()

@@ -10,8 +10,8 @@
 #![forbid(unsafe_code)]
 
 use std::io::{Read, Write};
-use std::os::unix::net::{UnixListener, UnixStream};
 use std::net::{TcpListener, TcpStream};
+use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -48,6 +48,9 @@ struct Cli {
     /// Pin the server to CPU 1 and this client to CPU 0.
     #[arg(long)]
     pin: bool,
+    /// Sleep this many µs between requests (1000 = a 1 kHz control loop; 0 = back to back).
+    #[arg(long, default_value_t = 0)]
+    gap_us: u64,
     /// Stop starting new measurements after this many seconds.
     #[arg(long, default_value_t = 600)]
     max_seconds: u64,
@@ -129,7 +132,9 @@ fn main() -> Result<()> {
                     s.set_nodelay(true)?;
                     serve_stream(s, obs, policy.as_ref())
                 }
-                "echo-iox" => serve_echo_iox(&addr, obs, &wait, domain.as_deref(), iox_root.as_deref()),
+                "echo-iox" => {
+                    serve_echo_iox(&addr, obs, &wait, domain.as_deref(), iox_root.as_deref())
+                }
                 other => bail!("unknown server kind {other}"),
             }
         }
@@ -179,7 +184,10 @@ fn serve_stream<S: Read + Write>(mut s: S, obs_len: usize, policy: Option<&Polic
         if let Some(p) = policy {
             p.act(&obs, &mut action)?;
         } else {
-            for (a, o) in action.iter_mut().zip(obs.iter().chain(std::iter::repeat(&0.0))) {
+            for (a, o) in action
+                .iter_mut()
+                .zip(obs.iter().chain(std::iter::repeat(&0.0)))
+            {
                 *a = *o;
             }
         }
@@ -194,10 +202,19 @@ fn serve_stream<S: Read + Write>(mut s: S, obs_len: usize, policy: Option<&Polic
 }
 
 /// An iceoryx2 server speaking the srpo wire protocol that answers without a model.
-fn serve_echo_iox(service: &str, obs: usize, wait: &str, domain: Option<&str>, root: Option<&Path>) -> Result<()> {
+fn serve_echo_iox(
+    service: &str,
+    obs: usize,
+    wait: &str,
+    domain: Option<&str>,
+    root: Option<&Path>,
+) -> Result<()> {
     let e = |x: &dyn std::fmt::Debug| anyhow!("{x:?}");
     let config = iceoryx_config(domain, root).map_err(|x| anyhow!(x))?;
-    let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|x| e(&x))?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Service>()
+        .map_err(|x| e(&x))?;
     let names = ServiceNames::new(service);
     let attrs = policy_attributes(obs, ACT).map_err(|x| anyhow!(x))?;
     let sname = |s: &str| -> Result<ServiceName> { s.try_into().map_err(|x| e(&x)) };
@@ -208,16 +225,30 @@ fn serve_echo_iox(service: &str, obs: usize, wait: &str, domain: Option<&str>, r
         .open_or_create_with_attributes(&attrs)
         .map_err(|x| e(&x))?;
     let server = svc.server_builder().create().map_err(|x| e(&x))?;
-    let wake_server = node.service_builder(&sname(&names.wake_server)?).event().open_or_create().map_err(|x| e(&x))?;
-    let wake_clients = node.service_builder(&sname(&names.wake_clients)?).event().open_or_create().map_err(|x| e(&x))?;
-    let notifier = wake_clients.notifier_builder().create().map_err(|x| e(&x))?;
+    let wake_server = node
+        .service_builder(&sname(&names.wake_server)?)
+        .event()
+        .open_or_create()
+        .map_err(|x| e(&x))?;
+    let wake_clients = node
+        .service_builder(&sname(&names.wake_clients)?)
+        .event()
+        .open_or_create()
+        .map_err(|x| e(&x))?;
+    let notifier = wake_clients
+        .notifier_builder()
+        .create()
+        .map_err(|x| e(&x))?;
     let listener = match wait {
         "block" => Some(wake_server.listener_builder().create().map_err(|x| e(&x))?),
         _ => None,
     };
     loop {
-        if let Some(l) = &listener {
-            l.timed_wait(|_| {}, Duration::from_millis(100)).map_err(|x| e(&x))?;
+        // a wait interrupted by SIGTERM is the orchestrator stopping us
+        if let Some(l) = &listener
+            && l.timed_wait(|_| {}, Duration::from_millis(100)).is_err()
+        {
+            return Ok(());
         }
         while let Some(active) = server.receive().map_err(|x| e(&x))? {
             let t0 = Instant::now();
@@ -271,6 +302,8 @@ struct Variant {
     path: &'static str, // "transport" | "srpo"
     transport: Transport,
     obs: usize,
+    /// Block mode with the default short spins before sleeping (server 50 µs, client 20 µs).
+    adaptive: bool,
 }
 
 struct Row {
@@ -310,7 +343,14 @@ fn orchestrate(cli: &Cli) -> Result<()> {
     std::fs::create_dir(&models)?;
     let w = srpo_tests::random_policy(&[17, 256, 256, ACT], &mut srpo_tests::Rng(7), false);
     let model_file = models.join(default_file_name(1));
-    ModelFile::new(ModelInfo { model_version: 1, ..ModelInfo::default() }, w).write_atomic(&model_file)?;
+    ModelFile::new(
+        ModelInfo {
+            model_version: 1,
+            ..ModelInfo::default()
+        },
+        w,
+    )
+    .write_atomic(&model_file)?;
     let mut ctx = Ctx {
         me,
         server_bin,
@@ -323,12 +363,32 @@ fn orchestrate(cli: &Cli) -> Result<()> {
     };
     let mut variants = Vec::new();
     for &obs in &cli.sizes {
-        for t in [Transport::IoxSpin, Transport::IoxBlock, Transport::Uds, Transport::Tcp] {
-            variants.push(Variant { path: "transport", transport: t, obs });
+        for t in [
+            Transport::IoxSpin,
+            Transport::IoxBlock,
+            Transport::Uds,
+            Transport::Tcp,
+        ] {
+            variants.push(Variant {
+                path: "transport",
+                transport: t,
+                obs,
+                adaptive: false,
+            });
         }
     }
-    for t in [Transport::IoxSpin, Transport::IoxBlock, Transport::Uds] {
-        variants.push(Variant { path: "srpo", transport: t, obs: 17 });
+    for (t, adaptive) in [
+        (Transport::IoxSpin, false),
+        (Transport::IoxBlock, true),
+        (Transport::IoxBlock, false),
+        (Transport::Uds, false),
+    ] {
+        variants.push(Variant {
+            path: "srpo",
+            transport: t,
+            obs: 17,
+            adaptive,
+        });
     }
     let mut rows: Vec<Row> = variants
         .iter()
@@ -349,9 +409,19 @@ fn orchestrate(cli: &Cli) -> Result<()> {
                 break 'rounds;
             }
             let v = rows[i].variant.clone();
-            eprintln!("round {}/{}: {} {} obs={}", round + 1, cli.rounds, v.path, v.transport.name(), v.obs);
-            let h = measure(&mut ctx, &v, cli.n).with_context(|| format!("{v:?}"))?;
-            rows[i].round_p50.push(h.value_at_quantile(0.5) as f64 / 1e3);
+            eprintln!(
+                "round {}/{}: {} {} obs={}",
+                round + 1,
+                cli.rounds,
+                v.path,
+                v.transport.name(),
+                v.obs
+            );
+            let h = measure(&mut ctx, &v, cli.n, Duration::from_micros(cli.gap_us))
+                .with_context(|| format!("{v:?}"))?;
+            rows[i]
+                .round_p50
+                .push(h.value_at_quantile(0.5) as f64 / 1e3);
             rows[i].hist.add(&h).map_err(|e| anyhow!("{e:?}"))?;
         }
     }
@@ -360,11 +430,17 @@ fn orchestrate(cli: &Cli) -> Result<()> {
 }
 
 fn spawn(mut cmd: Command) -> Result<Child> {
-    Ok(cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit()).spawn()?)
+    Ok(cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()?)
 }
 
 fn stop(mut child: Child) {
-    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
     let deadline = Instant::now() + Duration::from_secs(3);
     while Instant::now() < deadline {
         if let Ok(Some(_)) = child.try_wait() {
@@ -376,12 +452,16 @@ fn stop(mut child: Child) {
     let _ = child.wait();
 }
 
-fn measure(ctx: &mut Ctx, v: &Variant, n: u64) -> Result<Histogram<u64>> {
+fn measure(ctx: &mut Ctx, v: &Variant, n: u64, gap: Duration) -> Result<Histogram<u64>> {
     ctx.counter += 1;
     let service = format!("lat/{}", ctx.counter);
     let root = ctx.dir.path().join("iox");
     std::fs::create_dir_all(&root)?;
-    let pin_args: Vec<String> = if ctx.pin { vec!["--pin".into(), "1".into()] } else { vec![] };
+    let pin_args: Vec<String> = if ctx.pin {
+        vec!["--pin".into(), "1".into()]
+    } else {
+        vec![]
+    };
     let wait = match v.transport {
         Transport::IoxSpin => "spin",
         _ => "block",
@@ -392,20 +472,49 @@ fn measure(ctx: &mut Ctx, v: &Variant, n: u64) -> Result<Histogram<u64>> {
             let mut cmd;
             if v.path == "srpo" {
                 cmd = Command::new(&ctx.server_bin);
-                cmd.arg("--models").arg(&ctx.models).args(["--service", &service, "--wait", wait, "--stats-secs", "0"]);
+                cmd.arg("--models").arg(&ctx.models).args([
+                    "--service",
+                    &service,
+                    "--wait",
+                    wait,
+                    "--stats-secs",
+                    "0",
+                ]);
+                cmd.args(["--block-spin-us", if v.adaptive { "50" } else { "0" }]);
                 if ctx.pin {
                     cmd.args(["--pin-cpu", "1"]);
                 }
             } else {
                 cmd = Command::new(&ctx.me);
-                cmd.args(["serve", "--kind", "echo-iox", "--obs", &v.obs.to_string(), "--wait", wait, "--addr", &service]);
+                cmd.args([
+                    "serve",
+                    "--kind",
+                    "echo-iox",
+                    "--obs",
+                    &v.obs.to_string(),
+                    "--wait",
+                    wait,
+                    "--addr",
+                    &service,
+                ]);
                 cmd.args(&pin_args);
             }
-            cmd.args(["--domain", &ctx.domain]).arg("--iox-root").arg(&root);
+            cmd.args(["--domain", &ctx.domain])
+                .arg("--iox-root")
+                .arg(&root);
             cmd.env("RUST_LOG", "warn");
             let child = spawn(cmd)?;
             let opts = ClientOptions {
-                wait: if wait == "spin" { WaitMode::Spin } else { WaitMode::Block },
+                wait: if wait == "spin" {
+                    WaitMode::Spin
+                } else {
+                    WaitMode::Block
+                },
+                block_spin: if v.path == "srpo" && v.adaptive {
+                    Duration::from_micros(20)
+                } else {
+                    Duration::ZERO
+                },
                 connect_timeout: Duration::from_secs(10),
                 timeout: Duration::from_secs(5),
                 domain: Some(ctx.domain.clone()),
@@ -419,6 +528,9 @@ fn measure(ctx: &mut Ctx, v: &Variant, n: u64) -> Result<Histogram<u64>> {
                     c.act_into(&obs, &mut out)?;
                 }
                 for _ in 0..n {
+                    if !gap.is_zero() {
+                        std::thread::sleep(gap);
+                    }
                     let t = Instant::now();
                     c.act_into(&obs, &mut out)?;
                     hist.saturating_record(t.elapsed().as_nanos() as u64);
@@ -430,12 +542,31 @@ fn measure(ctx: &mut Ctx, v: &Variant, n: u64) -> Result<Histogram<u64>> {
         }
         (_, Transport::Uds | Transport::Tcp) => {
             let addr = match v.transport {
-                Transport::Uds => ctx.dir.path().join(format!("s{}.sock", ctx.counter)).display().to_string(),
-                _ => (40_000 + (std::process::id() % 10_000) as u16 + ctx.counter as u16).to_string(),
+                Transport::Uds => ctx
+                    .dir
+                    .path()
+                    .join(format!("s{}.sock", ctx.counter))
+                    .display()
+                    .to_string(),
+                _ => {
+                    (40_000 + (std::process::id() % 10_000) as u16 + ctx.counter as u16).to_string()
+                }
             };
-            let kind = if v.transport == Transport::Uds { "uds" } else { "tcp" };
+            let kind = if v.transport == Transport::Uds {
+                "uds"
+            } else {
+                "tcp"
+            };
             let mut cmd = Command::new(&ctx.me);
-            cmd.args(["serve", "--kind", kind, "--obs", &v.obs.to_string(), "--addr", &addr]);
+            cmd.args([
+                "serve",
+                "--kind",
+                kind,
+                "--obs",
+                &v.obs.to_string(),
+                "--addr",
+                &addr,
+            ]);
             cmd.args(&pin_args);
             if v.path == "srpo" {
                 cmd.arg("--model").arg(&ctx.model_file);
@@ -448,6 +579,9 @@ fn measure(ctx: &mut Ctx, v: &Variant, n: u64) -> Result<Histogram<u64>> {
                     let mut buf = Vec::new();
                     let mut resp = [0u8; RESPONSE_BYTES];
                     for i in 0..(1000 + n) {
+                        if i >= 1000 && !gap.is_zero() {
+                            std::thread::sleep(gap);
+                        }
                         let t = Instant::now();
                         encode_request(&mut buf, i, &obs);
                         s.write_all(&buf)?;
@@ -460,15 +594,21 @@ fn measure(ctx: &mut Ctx, v: &Variant, n: u64) -> Result<Histogram<u64>> {
                 };
                 loop {
                     let conn: Result<Box<dyn ReadWrite>> = match v.transport {
-                        Transport::Uds => UnixStream::connect(&addr).map(|s| Box::new(s) as Box<dyn ReadWrite>).map_err(Into::into),
-                        _ => TcpStream::connect(("127.0.0.1", addr.parse::<u16>()?)).and_then(|s| {
-                            s.set_nodelay(true)?;
-                            Ok(Box::new(s) as Box<dyn ReadWrite>)
-                        }).map_err(Into::into),
+                        Transport::Uds => UnixStream::connect(&addr)
+                            .map(|s| Box::new(s) as Box<dyn ReadWrite>)
+                            .map_err(Into::into),
+                        _ => TcpStream::connect(("127.0.0.1", addr.parse::<u16>()?))
+                            .and_then(|s| {
+                                s.set_nodelay(true)?;
+                                Ok(Box::new(s) as Box<dyn ReadWrite>)
+                            })
+                            .map_err(Into::into),
                     };
                     match conn {
                         Ok(mut s) => return run(s.as_mut()),
-                        Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+                        Err(_) if Instant::now() < deadline => {
+                            std::thread::sleep(Duration::from_millis(10))
+                        }
                         Err(e) => return Err(e),
                     }
                 }
@@ -485,19 +625,29 @@ impl<T: Read + Write> ReadWrite for T {}
 
 fn report(rows: &[Row], cli: &Cli) -> Result<()> {
     let us = |h: &Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
-    println!("| path | transport | obs floats | p50 µs | p99 µs | p99.9 µs | p50 per round µs | n |");
+    println!(
+        "| path | transport | obs floats | p50 µs | p99 µs | p99.9 µs | p50 per round µs | n |"
+    );
     println!("|---|---|---:|---:|---:|---:|---|---:|");
     let mut json = Vec::new();
-    for r in rows.iter().filter(|r| r.hist.len() > 0) {
+    for r in rows.iter().filter(|r| !r.hist.is_empty()) {
         let v = &r.variant;
         let label = match (v.path, v.transport) {
             ("srpo", Transport::Uds) => "UDS blocking + same forward".to_string(),
+            ("srpo", Transport::IoxBlock) if v.adaptive => {
+                "iceoryx2 block (default: short spin before sleeping)".to_string()
+            }
+            ("srpo", Transport::IoxBlock) => "iceoryx2 block, no spin".to_string(),
             (_, t) => t.name().to_string(),
         };
         let rounds: Vec<String> = r.round_p50.iter().map(|p| format!("{p:.2}")).collect();
         println!(
             "| {} | {label} | {} | {:.2} | {:.2} | {:.2} | {} | {} |",
-            if v.path == "srpo" { "SRPO round trip (17→256→256→6)" } else { "transport only" },
+            if v.path == "srpo" {
+                "SRPO round trip (17→256→256→6)"
+            } else {
+                "transport only"
+            },
             v.obs,
             us(&r.hist, 0.5),
             us(&r.hist, 0.99),
@@ -512,11 +662,14 @@ fn report(rows: &[Row], cli: &Cli) -> Result<()> {
         }));
     }
     println!(
-        "\n{} requests per variant and round, {} rounds, pinned: {}, load average: {}",
+        "\n{} requests per variant and round, {} rounds, gap between requests {} µs, pinned: {}, load average: {}",
         cli.n,
         cli.rounds,
+        cli.gap_us,
         cli.pin,
-        std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim()
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
     );
     if let Some(path) = &cli.json {
         std::fs::write(path, serde_json::to_string_pretty(&json)?)?;

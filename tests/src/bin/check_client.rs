@@ -79,6 +79,7 @@ fn main() -> std::process::ExitCode {
         connect_timeout: Duration::from_secs(10),
         domain: a.domain.clone(),
         iox_root: a.root.clone().map(Into::into),
+        ..ClientOptions::default()
     };
     let mut client = match PolicyClient::connect(&a.service, &opts) {
         Ok(c) => c,
