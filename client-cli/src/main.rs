@@ -27,7 +27,7 @@ struct Cli {
     #[arg(long, default_value = "block", value_parser = ["spin", "block"], global = true)]
     wait: String,
     /// Block mode: poll this many µs for the answer before sleeping (0: sleep at once).
-    #[arg(long, default_value_t = 20, global = true)]
+    #[arg(long, default_value_t = 0, global = true)]
     block_spin_us: u64,
     /// Longest wait for one answer, ms.
     #[arg(long, default_value_t = 1000, global = true)]

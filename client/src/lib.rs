@@ -93,7 +93,7 @@ impl Default for ClientOptions {
             timeout: Duration::from_secs(1),
             connect_timeout: Duration::from_secs(5),
             wait: WaitMode::Block,
-            block_spin: Duration::from_micros(20),
+            block_spin: Duration::ZERO,
             domain: None,
             iox_root: None,
         }

@@ -31,9 +31,10 @@ pub struct Config {
     pub service: String,
     /// How the server waits for requests.
     pub wait: WaitMode,
-    /// In block mode, keep polling this long after the last request before sleeping again:
-    /// a controller's next request usually arrives within microseconds, and catching it
-    /// awake saves a wake-up. Zero blocks right away. No CPU is used while idle either way.
+    /// In block mode, while requests arrive back to back (less than four windows apart),
+    /// keep polling this long after each before sleeping again: catching the next request
+    /// awake saves a wake-up. Fixed-rate loops with larger gaps are not affected. Zero never
+    /// polls. No CPU is used while idle either way.
     pub block_spin: Duration,
     /// Pin the serving thread to this CPU (Linux).
     pub pin_cpu: Option<usize>,

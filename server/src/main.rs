@@ -28,8 +28,9 @@ struct Args {
     /// block: sleep on iceoryx2 events, no CPU while idle.
     #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
     wait: String,
-    /// Block mode: keep polling this many µs after the last request before sleeping again
-    /// (catches a control loop's next request awake; 0 sleeps at once; idle costs nothing).
+    /// Block mode: while requests arrive back to back (less than 4x this apart), keep polling
+    /// this many µs after each before sleeping again, to catch the next one without a
+    /// wake-up. Fixed-rate loops with larger gaps sleep at once. 0: never poll.
     #[arg(long, default_value_t = 50)]
     block_spin_us: u64,
     /// Pin the serving thread to this CPU (Linux).

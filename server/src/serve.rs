@@ -36,6 +36,8 @@ fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
 const SPIN_CHECK_EVERY: u32 = 1024;
 /// Housekeeping period: status requests, stop flag, signals.
 const TICK: Duration = Duration::from_millis(10);
+/// Requests closer than this many polling windows count as back to back (block mode).
+const BACK_TO_BACK_FACTOR: u32 = 4;
 
 struct State {
     registry: Registry,
@@ -49,6 +51,9 @@ struct State {
     wake_clients: Notifier<ipc::Service>,
     wake_clients_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     last_cleanup: Instant,
+    /// Time between the last two requests.
+    request_gap: Duration,
+    last_request: Instant,
     cleanup_interval: Duration,
     stats_interval: Option<Duration>,
 }
@@ -65,6 +70,8 @@ impl State {
             }
         };
         let t0 = Instant::now();
+        self.request_gap = t0.duration_since(self.last_request);
+        self.last_request = t0;
         let header = *active.user_header();
         let obs: &[f32] = active.payload();
         let served = self.registry.current();
@@ -167,6 +174,9 @@ impl State {
                 p50_ns: self.stats.quantile_ns(0.5),
                 p99_ns: self.stats.quantile_ns(0.99),
                 p999_ns: self.stats.quantile_ns(0.999),
+                swaps: 0,
+                rejected_files: 0,
+                last_swap_ns: 0,
             };
             if let Err(e) = active.send_copy(status) {
                 tracing::debug!(error = ?e, "status response not delivered");
@@ -295,6 +305,8 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         wake_clients,
         wake_clients_service,
         last_cleanup: Instant::now(),
+        request_gap: Duration::MAX,
+        last_request: Instant::now(),
         cleanup_interval: config.cleanup_interval,
         stats_interval: config.stats_interval,
     };
@@ -367,13 +379,18 @@ fn block_loop(
                     let _ = listener.try_wait(|_| {});
                     s.serve_all();
                     s.serve_status();
-                    // stay awake briefly: the next request of a control loop is often close
+                    // while requests come back to back, stay awake briefly to catch the next
+                    // one without a wake-up; a fixed-rate loop (gaps well above the window)
+                    // gets none, since polling there only delays the woken client
                     let mut last = Instant::now();
-                    while last.elapsed() < spin {
+                    let back_to_back = s.request_gap < spin * BACK_TO_BACK_FACTOR;
+                    while back_to_back && last.elapsed() < spin {
                         if s.serve_all() > 0 {
                             last = Instant::now();
                         } else {
-                            core::hint::spin_loop();
+                            // yield, not spin: a client woken onto this CPU must not wait
+                            // for the end of our polling window
+                            std::thread::yield_now();
                         }
                     }
                 } else if id.has_event_from(&tick) {

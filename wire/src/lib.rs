@@ -12,6 +12,8 @@
 //! Services of one server named `NAME` (see [`ServiceNames`]):
 //! - `NAME` — request-response, the policy;
 //! - `NAME/status` — request-response, [`StatusRequest`] → [`ServerStatus`];
+//! - `NAME/control` — request-response, [`ControlRequest`] → [`ControlResponse`] (versions,
+//!   pin, unpin, rollback);
 //! - `NAME/wake-server`, `NAME/wake-clients` — events for blocking waits.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
@@ -184,6 +186,120 @@ pub struct ServerStatus {
     pub p99_ns: u64,
     /// 99.9th percentile service time, ns.
     pub p999_ns: u64,
+    /// Model swaps since start.
+    pub swaps: u64,
+    /// Model files rejected since start.
+    pub rejected_files: u64,
+    /// Time from noticing the newest swapped-in file to the first answer it computed, ns.
+    pub last_swap_ns: u64,
+}
+
+/// Largest number of model versions a [`ControlResponse`] lists.
+pub const MAX_LISTED_VERSIONS: usize = 32;
+
+/// Operator commands of the control service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ControlOp {
+    /// List the known versions.
+    List = 0,
+    /// Serve `version` until unpinned, whatever newer files arrive.
+    Pin = 1,
+    /// Go back to serving the highest valid version.
+    Unpin = 2,
+    /// Pin the version served before the current one.
+    Rollback = 3,
+}
+
+impl ControlOp {
+    /// Decodes a wire value.
+    pub fn from_u32(v: u32) -> Option<ControlOp> {
+        match v {
+            0 => Some(ControlOp::List),
+            1 => Some(ControlOp::Pin),
+            2 => Some(ControlOp::Unpin),
+            3 => Some(ControlOp::Rollback),
+            _ => None,
+        }
+    }
+}
+
+/// A request of the control service.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("srpo.ControlRequest.v1")]
+#[repr(C)]
+pub struct ControlRequest {
+    /// Must be [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// A [`ControlOp`].
+    pub op: u32,
+    /// The version for [`ControlOp::Pin`].
+    pub version: u64,
+}
+
+/// State of one model version the server knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum VersionState {
+    /// Valid, not served.
+    Valid = 0,
+    /// Being served.
+    Serving = 1,
+    /// Failed validation or does not fit the service; see the server log for the reason.
+    Rejected = 2,
+}
+
+impl VersionState {
+    /// Decodes a wire value.
+    pub fn from_u32(v: u32) -> VersionState {
+        match v {
+            0 => VersionState::Valid,
+            1 => VersionState::Serving,
+            _ => VersionState::Rejected,
+        }
+    }
+    /// `valid`, `serving` or `rejected`.
+    pub fn name(self) -> &'static str {
+        match self {
+            VersionState::Valid => "valid",
+            VersionState::Serving => "serving",
+            VersionState::Rejected => "rejected",
+        }
+    }
+}
+
+/// One row of a [`ControlResponse`].
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct VersionEntry {
+    /// `model_version` (0 for a file whose version could not be read).
+    pub version: u64,
+    /// A [`VersionState`].
+    pub state: u32,
+    /// Reserved, zero.
+    pub flags: u32,
+}
+
+/// The answer of the control service: the outcome and the version table.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("srpo.ControlResponse.v1")]
+#[repr(C)]
+pub struct ControlResponse {
+    /// 0 ok, 1 unknown op or protocol, 2 version not known or not valid, 3 nothing to roll
+    /// back to.
+    pub status: u32,
+    /// Entries of `versions` in use.
+    pub count: u32,
+    /// The version being served.
+    pub serving: u64,
+    /// The pinned version, 0 when not pinned.
+    pub pinned: u64,
+    /// Model swaps since start.
+    pub swaps: u64,
+    /// Files rejected since start.
+    pub rejected_files: u64,
+    /// The newest [`MAX_LISTED_VERSIONS`] versions, newest first.
+    pub versions: [VersionEntry; MAX_LISTED_VERSIONS],
 }
 
 /// How a process waits for the other side.
@@ -224,6 +340,8 @@ pub struct ServiceNames {
     pub wake_server: String,
     /// Event: the server wakes blocking clients.
     pub wake_clients: String,
+    /// The operator control request-response service.
+    pub control: String,
 }
 
 impl ServiceNames {
@@ -234,6 +352,7 @@ impl ServiceNames {
             status: format!("{base}/status"),
             wake_server: format!("{base}/wake-server"),
             wake_clients: format!("{base}/wake-clients"),
+            control: format!("{base}/control"),
         }
     }
 }

@@ -48,6 +48,12 @@ struct Cli {
     /// Pin the server to CPU 1 and this client to CPU 0.
     #[arg(long)]
     pin: bool,
+    /// Server's --block-spin-us in the adaptive block variant.
+    #[arg(long, default_value_t = 50)]
+    server_block_spin_us: u64,
+    /// Client's block_spin in the adaptive block variant, µs.
+    #[arg(long, default_value_t = 0)]
+    client_block_spin_us: u64,
     /// Sleep this many µs between requests (1000 = a 1 kHz control loop; 0 = back to back).
     #[arg(long, default_value_t = 0)]
     gap_us: u64,
@@ -302,7 +308,7 @@ struct Variant {
     path: &'static str, // "transport" | "srpo"
     transport: Transport,
     obs: usize,
-    /// Block mode with the default short spins before sleeping (server 50 µs, client 20 µs).
+    /// Block mode with short spins before sleeping (`--server-block-spin-us`, `--client-block-spin-us`).
     adaptive: bool,
 }
 
@@ -417,7 +423,7 @@ fn orchestrate(cli: &Cli) -> Result<()> {
                 v.transport.name(),
                 v.obs
             );
-            let h = measure(&mut ctx, &v, cli.n, Duration::from_micros(cli.gap_us))
+            let h = measure(&mut ctx, &v, cli, Duration::from_micros(cli.gap_us))
                 .with_context(|| format!("{v:?}"))?;
             rows[i]
                 .round_p50
@@ -452,7 +458,8 @@ fn stop(mut child: Child) {
     let _ = child.wait();
 }
 
-fn measure(ctx: &mut Ctx, v: &Variant, n: u64, gap: Duration) -> Result<Histogram<u64>> {
+fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histogram<u64>> {
+    let n = cli.n;
     ctx.counter += 1;
     let service = format!("lat/{}", ctx.counter);
     let root = ctx.dir.path().join("iox");
@@ -480,7 +487,12 @@ fn measure(ctx: &mut Ctx, v: &Variant, n: u64, gap: Duration) -> Result<Histogra
                     "--stats-secs",
                     "0",
                 ]);
-                cmd.args(["--block-spin-us", if v.adaptive { "50" } else { "0" }]);
+                let spin = if v.adaptive {
+                    cli.server_block_spin_us
+                } else {
+                    0
+                };
+                cmd.args(["--block-spin-us", &spin.to_string()]);
                 if ctx.pin {
                     cmd.args(["--pin-cpu", "1"]);
                 }
@@ -634,9 +646,10 @@ fn report(rows: &[Row], cli: &Cli) -> Result<()> {
         let v = &r.variant;
         let label = match (v.path, v.transport) {
             ("srpo", Transport::Uds) => "UDS blocking + same forward".to_string(),
-            ("srpo", Transport::IoxBlock) if v.adaptive => {
-                "iceoryx2 block (default: short spin before sleeping)".to_string()
-            }
+            ("srpo", Transport::IoxBlock) if v.adaptive => format!(
+                "iceoryx2 block, polling window: server {} µs, client {} µs",
+                cli.server_block_spin_us, cli.client_block_spin_us
+            ),
             ("srpo", Transport::IoxBlock) => "iceoryx2 block, no spin".to_string(),
             (_, t) => t.name().to_string(),
         };
