@@ -441,8 +441,14 @@ mod tests {
         );
         assert_eq!(
             (size_of::<ServerStatus>(), align_of::<ServerStatus>()),
-            (112, 8)
+            (136, 8)
         );
+        assert_eq!(
+            (size_of::<ControlRequest>(), align_of::<ControlRequest>()),
+            (16, 8)
+        );
+        assert_eq!(size_of::<VersionEntry>(), 16);
+        assert_eq!(size_of::<ControlResponse>(), 40 + 16 * MAX_LISTED_VERSIONS);
     }
 
     #[test]
