@@ -7,11 +7,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use srpo_client::{ClientOptions, PolicyClient, WaitMode};
+use srpo_client::{
+    ClientOptions, ControlOp, ControlResponse, PolicyClient, VersionState, WaitMode,
+};
 
 /// Query an srpo-server over iceoryx2 shared memory.
 ///
-/// Exit status: 0 success, 1 error (no server, timeout, rejected request), 2 bad usage.
+/// act, status and ping query the policy; versions, pin, unpin and rollback control which
+/// model version the server serves. Exit status: 0 success, 1 error (no server, timeout,
+/// rejected request or command), 2 bad usage.
 #[derive(Debug, Parser)]
 #[command(name = "srpo-client", version, about, long_about)]
 struct Cli {
@@ -62,6 +66,21 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// The model versions the server knows, with their state, the pin and the counters.
+    Versions {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Serve VERSION until `unpin`, whatever newer files arrive.
+    Pin {
+        /// A valid version in the server's model directory.
+        version: u64,
+    },
+    /// Serve the highest valid version again.
+    Unpin,
+    /// Pin the version served before the current one.
+    Rollback,
     /// Client-side round-trip latency over N requests (zero observations).
     Ping {
         /// Requests to send.
@@ -142,6 +161,12 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&v)?);
             }
         }
+        Command::Versions { json } => print_versions(&client.control(ControlOp::List, 0)?, json),
+        Command::Pin { version } => {
+            print_versions(&client.control(ControlOp::Pin, version)?, false)
+        }
+        Command::Unpin => print_versions(&client.control(ControlOp::Unpin, 0)?, false),
+        Command::Rollback => print_versions(&client.control(ControlOp::Rollback, 0)?, false),
         Command::Ping { count, json } => {
             let obs = vec![0.0f32; client.obs_dim()];
             let mut action = vec![0.0f32; client.act_dim()];
@@ -175,6 +200,44 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn print_versions(r: &ControlResponse, json: bool) {
+    let rows: Vec<(u64, &str)> = r.versions[..(r.count as usize).min(r.versions.len())]
+        .iter()
+        .map(|e| (e.version, VersionState::from_u32(e.state).name()))
+        .collect();
+    if json {
+        let versions: Vec<_> = rows
+            .iter()
+            .map(|(v, s)| serde_json::json!({"version": v, "state": s}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({
+                "serving": r.serving,
+                "pinned": (r.pinned != 0).then_some(r.pinned),
+                "swaps": r.swaps,
+                "rejected_files": r.rejected_files,
+                "versions": versions,
+            })
+        );
+        return;
+    }
+    println!(
+        "serving {}{}  (swaps {}, rejected files {})",
+        r.serving,
+        if r.pinned != 0 {
+            format!(", pinned to {}", r.pinned)
+        } else {
+            String::new()
+        },
+        r.swaps,
+        r.rejected_files
+    );
+    for (v, s) in rows {
+        println!("  {v:>10}  {s}");
+    }
 }
 
 fn parse_obs(text: &str) -> Result<Vec<f32>> {

@@ -24,11 +24,11 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+pub use srpo_wire::{ControlOp, ControlResponse, ServerStatus, Status, VersionState, WaitMode};
 use srpo_wire::{
-    MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames,
+    ControlRequest, MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServiceNames,
     StatusRequest, attr, iceoryx_config,
 };
-pub use srpo_wire::{Status, WaitMode};
 
 /// Why a call failed. Controllers branch on these.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -60,6 +60,9 @@ pub enum ClientError {
         /// The server's protocol attribute.
         found: String,
     },
+    /// The server refused an operator command.
+    #[error("control: {0}")]
+    Control(String),
     /// An iceoryx2 operation failed.
     #[error("iceoryx2: {0}")]
     Ipc(String),
@@ -125,7 +128,10 @@ pub struct Answer {
 }
 
 type PolicyPort = Client<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>;
-type StatusPort = Client<ipc::Service, StatusRequest, (), ServerStatus, ()>;
+/// A client port of a side service (status, control): fixed request and response types.
+type SidePort<Req, Resp> = Client<ipc::Service, Req, (), Resp, ()>;
+type StatusPort = SidePort<StatusRequest, ServerStatus>;
+type ControlPort = SidePort<ControlRequest, ControlResponse>;
 type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
     [f32],
@@ -138,6 +144,7 @@ struct Connection {
     service: PolicyService,
     port: PolicyPort,
     status: Option<StatusPort>,
+    control: Option<ControlPort>,
     wake_server_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     wake_server: Notifier<ipc::Service>,
     wake_me: Option<Listener<ipc::Service>>,
@@ -310,6 +317,7 @@ impl PolicyClient {
             service,
             port,
             status: None,
+            control: None,
             wake_server_service,
             wake_server,
             wake_me,
@@ -481,41 +489,70 @@ impl PolicyClient {
 
     /// The server's status: model version, dims, uptime, counters, service-time percentiles.
     pub fn status(&mut self) -> Result<ServerStatus, ClientError> {
-        let timeout = self.opts.timeout;
-        let names = self.names.clone();
-        let node_ptr = &self.node;
-        let conn = match self.conn.as_mut() {
-            Some(c) => c,
-            None => return Err(ClientError::ServerGone(names.policy)),
+        let req = StatusRequest {
+            protocol: PROTOCOL_VERSION,
+            flags: 0,
         };
-        if conn.status.is_none() {
-            let name: ServiceName = names
-                .status
-                .as_str()
-                .try_into()
-                .map_err(ipc("service name"))?;
-            let service = node_ptr
-                .service_builder(&name)
-                .request_response::<StatusRequest, ServerStatus>()
-                .open()
-                .map_err(ipc("opening the status service"))?;
-            conn.status = Some(
-                service
-                    .client_builder()
-                    .create()
-                    .map_err(ipc("creating the status port"))?,
-            );
+        let name = self.names.status.clone();
+        self.call(&name, |c| &mut c.status, req)
+    }
+
+    /// Sends an operator command to the server's control service; the answer lists the known
+    /// versions either way.
+    pub fn control(&mut self, op: ControlOp, version: u64) -> Result<ControlResponse, ClientError> {
+        let req = ControlRequest {
+            protocol: PROTOCOL_VERSION,
+            op: op as u32,
+            version,
+        };
+        let name = self.names.control.clone();
+        let resp = self.call(&name, |c| &mut c.control, req)?;
+        match resp.status {
+            0 => Ok(resp),
+            2 => Err(ClientError::Control(format!(
+                "version {version} is not a valid model in the server's directory"
+            ))),
+            3 => Err(ClientError::Control(
+                "no earlier version to roll back to".into(),
+            )),
+            other => Err(ClientError::Control(format!("refused (status {other})"))),
         }
-        let port = conn
-            .status
+    }
+
+    /// One request on a side service (status, control) with its own lazily opened port.
+    fn call<Req, Resp>(
+        &mut self,
+        service: &str,
+        slot: fn(&mut Connection) -> &mut Option<SidePort<Req, Resp>>,
+        req: Req,
+    ) -> Result<Resp, ClientError>
+    where
+        Req: ZeroCopySend + std::fmt::Debug + Copy + 'static,
+        Resp: ZeroCopySend + std::fmt::Debug + Copy + 'static,
+    {
+        let timeout = self.opts.timeout;
+        self.connection()?;
+        let node = &self.node;
+        let conn = self
+            .conn
+            .as_mut()
+            .ok_or_else(|| ClientError::ServerGone(service.to_string()))?;
+        if slot(conn).is_none() {
+            let name: ServiceName = service.try_into().map_err(ipc("service name"))?;
+            let port = node
+                .service_builder(&name)
+                .request_response::<Req, Resp>()
+                .open()
+                .map_err(ipc("opening a side service"))?
+                .client_builder()
+                .create()
+                .map_err(ipc("creating a side-service port"))?;
+            *slot(conn) = Some(port);
+        }
+        let port = slot(conn)
             .as_ref()
-            .ok_or_else(|| ClientError::Ipc("no status port".into()))?;
-        let pending = port
-            .send_copy(StatusRequest {
-                protocol: PROTOCOL_VERSION,
-                flags: 0,
-            })
-            .map_err(ipc("sending the status request"))?;
+            .ok_or_else(|| ClientError::Ipc("no side-service port".into()))?;
+        let pending = port.send_copy(req).map_err(ipc("sending"))?;
         conn.wake_server()?;
         let start = Instant::now();
         loop {

@@ -2,14 +2,17 @@
 //! iceoryx2 request-response until SIGINT/SIGTERM (or a stop flag), so tests and embedders
 //! start the real server in-process or as a child.
 //!
-//! Layout: [`registry`] loads and holds the served model (behind an `ArcSwap`, so a reload is
-//! one pointer swap and in-flight requests finish on the version they started with), `serve`
-//! runs the request loop in spin or block mode, [`stats`] keeps the counters and the service-time
-//! histogram.
+//! Layout: [`registry`] holds the served model (behind an `ArcSwap`, so a reload is one
+//! pointer swap and in-flight requests finish on the version they started with) and every
+//! version of the model directory, with the operator's pin; [`reload`] is the watcher thread
+//! that rescans the directory on inotify events and on a polling interval; `serve` runs the
+//! request loop in spin or block mode and the status and control services; [`stats`] keeps
+//! the counters and the service-time histogram.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
 pub mod registry;
+pub mod reload;
 mod serve;
 pub mod stats;
 
@@ -42,6 +45,9 @@ pub struct Config {
     pub max_clients: usize,
     /// How often dead clients are cleaned up.
     pub cleanup_interval: Duration,
+    /// How often the model directory is rescanned besides inotify events (`None`: never,
+    /// no hot reload at all).
+    pub reload_poll: Option<Duration>,
     /// How often a stats line is logged (`None`: never).
     pub stats_interval: Option<Duration>,
     /// iceoryx2 domain (file prefix) isolating this server's services.
@@ -63,6 +69,7 @@ impl Config {
             pin_cpu: None,
             max_clients: 32,
             cleanup_interval: Duration::from_millis(250),
+            reload_poll: Some(Duration::from_millis(500)),
             stats_interval: Some(Duration::from_secs(10)),
             domain: None,
             iox_root: None,

@@ -12,7 +12,10 @@ use srpo_server::{Config, WaitMode};
 /// Serve an SRPO policy to controller processes over iceoryx2 shared memory.
 ///
 /// Loads the highest valid model version in --models, then answers action requests on the
-/// iceoryx2 service --service until SIGINT or SIGTERM. Invalid requests (wrong length, NaN,
+/// iceoryx2 service --service until SIGINT or SIGTERM. New versions written into --models
+/// (atomically, e.g. by `srpo-model import` or `srpo-train`) are validated off the request
+/// path and swapped in without dropping a request; invalid files, files of other dims, hidden
+/// and temp files are never served. `srpo-client versions|pin|unpin|rollback` control it. Invalid requests (wrong length, NaN,
 /// unknown protocol, expired deadline) get an error status; the server never stops on bad
 /// input. Logs go to stderr (RUST_LOG=debug shows every rejected request).
 #[derive(Debug, Parser)]
@@ -42,6 +45,9 @@ struct Args {
     /// Interval between dead-client cleanups, ms.
     #[arg(long, default_value_t = 250)]
     cleanup_ms: u64,
+    /// Rescan the model directory this often besides inotify events, ms (0: no hot reload).
+    #[arg(long, default_value_t = 500)]
+    poll_ms: u64,
     /// Interval between stats log lines, s (0: never).
     #[arg(long, default_value_t = 10)]
     stats_secs: u64,
@@ -77,6 +83,7 @@ fn main() -> ExitCode {
         pin_cpu: args.pin_cpu,
         max_clients: args.max_clients,
         cleanup_interval: Duration::from_millis(args.cleanup_ms.max(1)),
+        reload_poll: (args.poll_ms > 0).then(|| Duration::from_millis(args.poll_ms)),
         stats_interval: (args.stats_secs > 0).then(|| Duration::from_secs(args.stats_secs)),
         domain: args.domain,
         iox_root: args.iox_root,

@@ -1,8 +1,15 @@
-//! The served model: found in the model directory, validated, prepared, held behind an
-//! `ArcSwap` so that requests read it without locks.
+//! The served model and every version the model directory holds.
+//!
+//! The request path reads the current model through an `ArcSwap` (no lock; a snapshot stays
+//! valid however long a request holds it). The control plane (directory rescans, pin, unpin,
+//! rollback) takes a mutex, validates and prepares a new model entirely off the request path,
+//! then swaps the pointer in one store.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Instant, SystemTime};
 
 use arc_swap::ArcSwap;
 use srpo_model_format::{FormatError, ModelFile};
@@ -17,9 +24,11 @@ pub struct Served {
     pub version: u64,
     /// The file it was loaded from.
     pub path: PathBuf,
+    /// When its file was first seen valid (for the swap-latency counter).
+    pub noticed: Instant,
 }
 
-/// Why no model could be loaded.
+/// Why no model could be loaded at start.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum LoadError {
@@ -44,8 +53,28 @@ pub enum LoadError {
     Kernel(#[from] srpo_policy::KernelUnavailable),
 }
 
+/// Why a control command was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ControlError {
+    /// No valid file of that version is known.
+    #[error("version {0} is not a valid model in the directory")]
+    UnknownVersion(u64),
+    /// No earlier version was served.
+    #[error("no earlier version to roll back to")]
+    NothingToRollBack,
+    /// The file changed or vanished between validation and loading.
+    #[error("loading version {version}: {reason}")]
+    Load {
+        /// The version.
+        version: u64,
+        /// What went wrong.
+        reason: String,
+    },
+}
+
 /// Whether a directory entry can be a model file: not hidden (writers' temp files and editor
-/// swap files start with `.`), not a temp file, and a `.safetensors` file.
+/// swap files start with `.`), not a temp or backup file, and a `.safetensors` file.
 pub fn is_candidate(path: &Path) -> bool {
     let Some(name) = path.file_name().map(|n| n.to_string_lossy()) else {
         return false;
@@ -56,64 +85,144 @@ pub fn is_candidate(path: &Path) -> bool {
         && name.ends_with(".safetensors")
 }
 
-/// Validates every candidate in `dir` and returns the valid model with the highest version;
-/// every rejected file is logged with its reason.
-pub fn load_newest(dir: &Path, kernel: Option<Kernel>) -> Result<Served, LoadError> {
-    let entries = std::fs::read_dir(dir).map_err(|error| LoadError::Dir {
-        path: dir.to_path_buf(),
-        error,
-    })?;
-    let mut best: Option<(u64, PathBuf, ModelFile)> = None;
-    let mut rejected = 0;
-    for entry in entries.flatten() {
-        let path = entry.path();
-        if !is_candidate(&path) {
-            continue;
-        }
-        match ModelFile::read(&path) {
-            Ok(m) => {
-                let v = m.info.model_version;
-                if best.as_ref().is_none_or(|(bv, ..)| v > *bv) {
-                    best = Some((v, path, m));
-                }
-            }
-            Err(e) => {
-                rejected += 1;
-                let reason: &dyn std::fmt::Display = match &e {
-                    FormatError::Invalid { error, .. } => error,
-                    other => other,
-                };
-                tracing::warn!(file = %path.display(), %reason, "rejected model file");
-            }
-        }
-    }
-    let (version, path, model) = best.ok_or_else(|| LoadError::NoModel {
-        path: dir.to_path_buf(),
-        rejected,
-    })?;
-    let policy = match kernel {
-        Some(k) => Policy::with_kernel(&model.policy, k)?,
-        None => Policy::new(&model.policy),
-    };
-    Ok(Served {
-        policy,
-        version,
-        path,
+/// What identifies a file's content cheaply: a rewrite changes at least one of these.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Fingerprint {
+    len: u64,
+    modified: Option<SystemTime>,
+    inode: u64,
+}
+
+fn fingerprint(path: &Path) -> Option<Fingerprint> {
+    let m = std::fs::metadata(path).ok()?;
+    #[cfg(unix)]
+    let inode = std::os::unix::fs::MetadataExt::ino(&m);
+    #[cfg(not(unix))]
+    let inode = 0;
+    Some(Fingerprint {
+        len: m.len(),
+        modified: m.modified().ok(),
+        inode,
     })
 }
 
-/// The model being served; readers take a snapshot, a reload swaps the pointer.
+/// One file of the directory as last validated.
+#[derive(Debug, Clone)]
+enum Outcome {
+    Valid { version: u64, noticed: Instant },
+    Rejected { version: Option<u64> },
+}
+
+#[derive(Debug)]
+struct Known {
+    fingerprint: Fingerprint,
+    outcome: Outcome,
+}
+
+/// A row of [`Registry::versions`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct VersionInfo {
+    /// The version (0 if the file was too broken to tell).
+    pub version: u64,
+    /// Valid, serving or rejected.
+    pub state: srpo_wire::VersionState,
+}
+
+#[derive(Debug, Default)]
+struct Control {
+    known: BTreeMap<PathBuf, Known>,
+    pinned: Option<u64>,
+    /// Versions served, in order, for rollback.
+    history: Vec<u64>,
+}
+
+/// The model being served, the directory's versions, and the operator's pin.
 #[derive(Debug)]
 pub struct Registry {
     current: ArcSwap<Served>,
+    control: Mutex<Control>,
+    dir: PathBuf,
+    kernel: Option<Kernel>,
+    obs_dim: usize,
+    act_dim: usize,
+    swaps: AtomicU64,
+    rejected: AtomicU64,
+    last_swap_ns: AtomicU64,
 }
 
 impl Registry {
-    /// Holds `served`.
-    pub fn new(served: Served) -> Self {
-        Registry {
-            current: ArcSwap::from_pointee(served),
+    /// Scans `dir` and serves its highest valid version. The first model fixes the service's
+    /// dims; later files of other dims are rejected.
+    pub fn open(dir: &Path, kernel: Option<Kernel>) -> Result<Self, LoadError> {
+        std::fs::read_dir(dir).map_err(|error| LoadError::Dir {
+            path: dir.to_path_buf(),
+            error,
+        })?;
+        let mut control = Control::default();
+        let mut rejected = 0u64;
+        let mut best: Option<(u64, PathBuf, ModelFile)> = None;
+        for path in candidates(dir) {
+            let Some(fp) = fingerprint(&path) else {
+                continue;
+            };
+            match ModelFile::read(&path) {
+                Ok(m) => {
+                    let v = m.info.model_version;
+                    control.known.insert(
+                        path.clone(),
+                        Known {
+                            fingerprint: fp,
+                            outcome: Outcome::Valid {
+                                version: v,
+                                noticed: Instant::now(),
+                            },
+                        },
+                    );
+                    if best.as_ref().is_none_or(|(bv, ..)| v > *bv) {
+                        best = Some((v, path, m));
+                    }
+                }
+                Err(e) => {
+                    rejected += 1;
+                    log_rejected(&path, &reason_of(&e));
+                    control.known.insert(
+                        path,
+                        Known {
+                            fingerprint: fp,
+                            outcome: Outcome::Rejected { version: None },
+                        },
+                    );
+                }
+            }
         }
+        let (version, path, model) = best.ok_or_else(|| LoadError::NoModel {
+            path: dir.to_path_buf(),
+            rejected: rejected as usize,
+        })?;
+        let policy = prepare(&model, kernel)?;
+        let (obs_dim, act_dim) = (policy.obs_dim(), policy.act_dim());
+        // files of other dims than the first model's can never be served on this service
+        let mut registry = Registry {
+            current: ArcSwap::from_pointee(Served {
+                policy,
+                version,
+                path,
+                noticed: Instant::now(),
+            }),
+            control: Mutex::new(Control::default()),
+            dir: dir.to_path_buf(),
+            kernel,
+            obs_dim,
+            act_dim,
+            swaps: AtomicU64::new(0),
+            rejected: AtomicU64::new(rejected),
+            last_swap_ns: AtomicU64::new(0),
+        };
+        control.history.push(version);
+        registry.control = Mutex::new(control);
+        // re-check the others against the now fixed dims
+        registry.rescan_inner(true);
+        Ok(registry)
     }
 
     /// The current model; the snapshot stays valid however long it is held.
@@ -121,8 +230,289 @@ impl Registry {
         self.current.load()
     }
 
-    /// Replaces the served model; requests already holding a snapshot finish on the old one.
-    pub fn swap(&self, served: Served) {
-        self.current.store(Arc::new(served));
+    /// The model directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
     }
+
+    /// Swaps so far.
+    pub fn swaps(&self) -> u64 {
+        self.swaps.load(Ordering::Relaxed)
+    }
+    /// Rejected files so far (each rejected content counted once).
+    pub fn rejected(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed)
+    }
+    /// Time from noticing the newest swapped-in file to its first answer, ns.
+    pub fn last_swap_ns(&self) -> u64 {
+        self.last_swap_ns.load(Ordering::Relaxed)
+    }
+    /// Records the first answer of a newly swapped model.
+    pub fn record_first_answer(&self, served: &Served) {
+        let ns = served.noticed.elapsed().as_nanos() as u64;
+        self.last_swap_ns.store(ns, Ordering::Relaxed);
+        tracing::info!(
+            model_version = served.version,
+            ms = ns as f64 / 1e6,
+            "first answer on the new version"
+        );
+    }
+    /// The pinned version, if any.
+    pub fn pinned(&self) -> Option<u64> {
+        self.lock().pinned
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Control> {
+        // a panic while holding it cannot leave the map inconsistent in a way that matters
+        self.control.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Looks at the directory again: new or changed files are validated (unchanged ones are
+    /// not retried), vanished ones forgotten, and the target version (the pin, else the highest
+    /// valid one) is swapped in if it is not the one served.
+    pub fn rescan(&self) {
+        self.rescan_inner(false);
+    }
+
+    fn rescan_inner(&self, quiet_initial: bool) {
+        let mut control = self.lock();
+        let paths = candidates(&self.dir);
+        control.known.retain(|p, _| paths.contains(p));
+        for path in paths {
+            let Some(fp) = fingerprint(&path) else {
+                continue;
+            };
+            if control
+                .known
+                .get(&path)
+                .is_some_and(|k| k.fingerprint == fp && !quiet_initial)
+            {
+                continue;
+            }
+            if quiet_initial
+                && control
+                    .known
+                    .get(&path)
+                    .is_some_and(|k| matches!(k.outcome, Outcome::Rejected { .. }))
+            {
+                continue; // already counted and logged by `open`
+            }
+            let outcome = match self.validate(&path) {
+                Ok(version) => Outcome::Valid {
+                    version,
+                    noticed: Instant::now(),
+                },
+                Err((version, reason)) => {
+                    self.rejected.fetch_add(1, Ordering::Relaxed);
+                    log_rejected(&path, &reason);
+                    Outcome::Rejected { version }
+                }
+            };
+            if let Outcome::Valid { version, .. } = outcome
+                && !quiet_initial
+            {
+                tracing::info!(file = %path.display(), model_version = version, "new model file");
+            }
+            control.known.insert(
+                path,
+                Known {
+                    fingerprint: fp,
+                    outcome,
+                },
+            );
+        }
+        let target = control.pinned.or_else(|| highest_valid(&control));
+        if let Some(v) = target
+            && v != self.current().version
+            && let Err(e) = self.swap_to(&mut control, v)
+        {
+            tracing::warn!(error = %e, "keeping version {} serving", self.current().version);
+        }
+    }
+
+    /// Reads a file and checks it fits the service; `Err((version if known, reason))`.
+    fn validate(&self, path: &Path) -> Result<u64, (Option<u64>, String)> {
+        let m = ModelFile::read(path).map_err(|e| (None, reason_of(&e)))?;
+        let (s, a) = (m.policy.obs_dim(), m.policy.act_dim());
+        if (s, a) != (self.obs_dim, self.act_dim) {
+            return Err((
+                Some(m.info.model_version),
+                format!(
+                    "dims obs {s} / act {a} do not match the service's obs {} / act {}",
+                    self.obs_dim, self.act_dim
+                ),
+            ));
+        }
+        Ok(m.info.model_version)
+    }
+
+    /// Loads, prepares and swaps in `version` (off the request path).
+    fn swap_to(&self, control: &mut Control, version: u64) -> Result<(), ControlError> {
+        let (path, noticed) = control
+            .known
+            .iter()
+            .filter_map(|(p, k)| match k.outcome {
+                Outcome::Valid {
+                    version: v,
+                    noticed,
+                } if v == version => Some((p.clone(), noticed)),
+                _ => None,
+            })
+            .next_back()
+            .ok_or(ControlError::UnknownVersion(version))?;
+        let load = |reason: String| ControlError::Load { version, reason };
+        let model = ModelFile::read(&path).map_err(|e| load(reason_of(&e)))?;
+        if model.info.model_version != version {
+            return Err(load(format!("{} changed its version", path.display())));
+        }
+        let policy = prepare(&model, self.kernel).map_err(|e| load(e.to_string()))?;
+        let old = self.current().version;
+        self.current.store(Arc::new(Served {
+            policy,
+            version,
+            path: path.clone(),
+            noticed,
+        }));
+        control.history.push(version);
+        self.swaps.fetch_add(1, Ordering::Relaxed);
+        tracing::info!(file = %path.display(), from = old, to = version, pinned = ?control.pinned, "swapped model");
+        Ok(())
+    }
+
+    /// Serves `version` until [`unpin`](Self::unpin), whatever newer files arrive.
+    pub fn pin(&self, version: u64) -> Result<(), ControlError> {
+        let mut control = self.lock();
+        if !control
+            .known
+            .values()
+            .any(|k| matches!(k.outcome, Outcome::Valid { version: v, .. } if v == version))
+        {
+            return Err(ControlError::UnknownVersion(version));
+        }
+        if self.current().version != version {
+            self.swap_to(&mut control, version)?;
+        }
+        control.pinned = Some(version);
+        tracing::info!(model_version = version, "pinned");
+        Ok(())
+    }
+
+    /// Drops the pin and serves the highest valid version again.
+    pub fn unpin(&self) {
+        let mut control = self.lock();
+        control.pinned = None;
+        tracing::info!("unpinned");
+        if let Some(v) = highest_valid(&control)
+            && v != self.current().version
+            && let Err(e) = self.swap_to(&mut control, v)
+        {
+            tracing::warn!(error = %e, "unpin: keeping the current version");
+        }
+    }
+
+    /// Pins the version served before the current one; returns it.
+    pub fn rollback(&self) -> Result<u64, ControlError> {
+        let current = self.current().version;
+        let previous = {
+            let control = self.lock();
+            let valid = |v: u64| {
+                control
+                    .known
+                    .values()
+                    .any(|k| matches!(k.outcome, Outcome::Valid { version, .. } if version == v))
+            };
+            control
+                .history
+                .iter()
+                .rev()
+                .copied()
+                .find(|&v| v != current && valid(v))
+                .ok_or(ControlError::NothingToRollBack)?
+        };
+        self.pin(previous)?;
+        Ok(previous)
+    }
+
+    /// Known versions, rejected files first, then newest first; at most `max`.
+    pub fn versions(&self, max: usize) -> Vec<VersionInfo> {
+        let control = self.lock();
+        let serving = self.current().version;
+        let mut rows: Vec<VersionInfo> = control
+            .known
+            .values()
+            .map(|k| match k.outcome {
+                Outcome::Valid { version, .. } => VersionInfo {
+                    version,
+                    state: if version == serving {
+                        srpo_wire::VersionState::Serving
+                    } else {
+                        srpo_wire::VersionState::Valid
+                    },
+                },
+                Outcome::Rejected { version } => VersionInfo {
+                    version: version.unwrap_or(0),
+                    state: srpo_wire::VersionState::Rejected,
+                },
+            })
+            .collect();
+        // rejected files first (they want an operator's attention), then newest first
+        rows.sort_by_key(|r| {
+            (
+                r.state != srpo_wire::VersionState::Rejected,
+                std::cmp::Reverse(r.version),
+            )
+        });
+        rows.truncate(max);
+        rows
+    }
+}
+
+fn candidates(dir: &Path) -> Vec<PathBuf> {
+    match std::fs::read_dir(dir) {
+        Ok(entries) => {
+            let mut v: Vec<PathBuf> = entries
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| is_candidate(p))
+                .collect();
+            v.sort();
+            v
+        }
+        Err(e) => {
+            tracing::warn!(dir = %dir.display(), error = %e, "model directory unreadable; keeping the current model");
+            Vec::new()
+        }
+    }
+}
+
+fn highest_valid(control: &Control) -> Option<u64> {
+    control
+        .known
+        .values()
+        .filter_map(|k| match k.outcome {
+            Outcome::Valid { version, .. } => Some(version),
+            Outcome::Rejected { .. } => None,
+        })
+        .max()
+}
+
+fn prepare(
+    model: &ModelFile,
+    kernel: Option<Kernel>,
+) -> Result<Policy, srpo_policy::KernelUnavailable> {
+    match kernel {
+        Some(k) => Policy::with_kernel(&model.policy, k),
+        None => Ok(Policy::new(&model.policy)),
+    }
+}
+
+fn reason_of(e: &FormatError) -> String {
+    match e {
+        FormatError::Invalid { error, .. } => error.to_string(),
+        other => other.to_string(),
+    }
+}
+
+fn log_rejected(path: &Path, reason: &str) {
+    tracing::warn!(file = %path.display(), %reason, "rejected model file");
 }

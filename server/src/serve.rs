@@ -10,16 +10,18 @@ use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use srpo_wire::{
-    MAX_ACT, MAX_OBS, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames,
-    Status, StatusRequest, WaitMode, iceoryx_config, policy_attributes, unix_now_ns,
+    ControlOp, ControlRequest, ControlResponse, MAX_ACT, MAX_LISTED_VERSIONS, MAX_OBS,
+    PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames, Status,
+    StatusRequest, VersionEntry, WaitMode, iceoryx_config, policy_attributes, unix_now_ns,
 };
 
-use crate::registry::{Registry, load_newest};
+use crate::registry::Registry;
 use crate::stats::Stats;
 use crate::{Config, ServeError};
 
 type PolicyServer = Server<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>;
 type StatusServer = Server<ipc::Service, StatusRequest, (), ServerStatus, ()>;
+type ControlServer = Server<ipc::Service, ControlRequest, (), ControlResponse, ()>;
 type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
     [f32],
@@ -40,7 +42,10 @@ const TICK: Duration = Duration::from_millis(10);
 const BACK_TO_BACK_FACTOR: u32 = 4;
 
 struct State {
-    registry: Registry,
+    registry: Arc<Registry>,
+    /// Version of the last answer, to notice the first answer of a new model.
+    answered_version: u64,
+    control_server: ControlServer,
     stats: Stats,
     obs_dim: usize,
     act_dim: usize,
@@ -109,6 +114,12 @@ impl State {
         }
         response.status = status as u32;
         response.compute_ns = t0.elapsed().as_nanos() as u64;
+        if served.version != self.answered_version {
+            if self.answered_version != 0 {
+                self.registry.record_first_answer(&served);
+            }
+            self.answered_version = served.version;
+        }
         // a failed send means the client died mid-request: its answer has nowhere to go
         match active.loan_uninit() {
             Ok(r) => {
@@ -174,9 +185,9 @@ impl State {
                 p50_ns: self.stats.quantile_ns(0.5),
                 p99_ns: self.stats.quantile_ns(0.99),
                 p999_ns: self.stats.quantile_ns(0.999),
-                swaps: 0,
-                rejected_files: 0,
-                last_swap_ns: 0,
+                swaps: self.registry.swaps(),
+                rejected_files: self.registry.rejected(),
+                last_swap_ns: self.registry.last_swap_ns(),
             };
             if let Err(e) = active.send_copy(status) {
                 tracing::debug!(error = ?e, "status response not delivered");
@@ -185,9 +196,71 @@ impl State {
         }
     }
 
+    /// Operator commands: list versions, pin, unpin, rollback.
+    fn serve_control(&mut self) {
+        loop {
+            let active = match self.control_server.receive() {
+                Ok(Some(a)) => a,
+                Ok(None) => return,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "receiving a control request failed");
+                    return;
+                }
+            };
+            let req = *active.payload();
+            let status = match (req.protocol, ControlOp::from_u32(req.op)) {
+                (PROTOCOL_VERSION, Some(ControlOp::List)) => 0,
+                (PROTOCOL_VERSION, Some(ControlOp::Pin)) => match self.registry.pin(req.version) {
+                    Ok(()) => 0,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "pin refused");
+                        2
+                    }
+                },
+                (PROTOCOL_VERSION, Some(ControlOp::Unpin)) => {
+                    self.registry.unpin();
+                    0
+                }
+                (PROTOCOL_VERSION, Some(ControlOp::Rollback)) => match self.registry.rollback() {
+                    Ok(v) => {
+                        tracing::info!(model_version = v, "rolled back");
+                        0
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "rollback refused");
+                        3
+                    }
+                },
+                _ => 1,
+            };
+            let rows = self.registry.versions(MAX_LISTED_VERSIONS);
+            let mut resp = ControlResponse {
+                status,
+                count: rows.len() as u32,
+                serving: self.registry.current().version,
+                pinned: self.registry.pinned().unwrap_or(0),
+                swaps: self.registry.swaps(),
+                rejected_files: self.registry.rejected(),
+                ..ControlResponse::default()
+            };
+            for (slot, row) in resp.versions.iter_mut().zip(&rows) {
+                *slot = VersionEntry {
+                    version: row.version,
+                    state: row.state as u32,
+                    flags: 0,
+                };
+            }
+            if let Err(e) = active.send_copy(resp) {
+                tracing::debug!(error = ?e, "control response not delivered");
+            }
+            self.notify_clients();
+        }
+    }
+
     /// Periodic work off the request path: dead-client cleanup, status, stats.
     fn housekeeping(&mut self, node: &Node<ipc::Service>) {
         self.serve_status();
+        self.serve_control();
         if self.last_cleanup.elapsed() >= self.cleanup_interval {
             let state = node.try_cleanup_dead_nodes();
             if state.cleanups > 0 || state.failed_cleanups > 0 {
@@ -210,7 +283,8 @@ impl State {
 
 /// Serves until SIGINT/SIGTERM or until `stop` is set.
 pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeError> {
-    let served = load_newest(&config.models, config.kernel)?;
+    let registry = Arc::new(Registry::open(&config.models, config.kernel)?);
+    let served = registry.current();
     let (obs_dim, act_dim) = (served.policy.obs_dim(), served.policy.act_dim());
     if act_dim > MAX_ACT || obs_dim > MAX_OBS {
         return Err(ServeError::Config(format!(
@@ -226,6 +300,8 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         kernel = %served.policy.kernel(),
         "loaded model"
     );
+    let first_version = served.version;
+    drop(served);
     let iox = iceoryx_config(config.domain.as_deref(), config.iox_root.as_deref())
         .map_err(ServeError::Config)?;
     let node = NodeBuilder::new()
@@ -273,6 +349,18 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .server_builder()
         .create()
         .map_err(ipc("creating the status server port"))?;
+    let control_service = node
+        .service_builder(&name(&names.control)?)
+        .request_response::<ControlRequest, ControlResponse>()
+        .max_clients(config.max_clients)
+        .max_servers(2)
+        .max_nodes(config.max_clients + 8)
+        .open_or_create()
+        .map_err(ipc("opening the control service"))?;
+    let control_server = control_service
+        .server_builder()
+        .create()
+        .map_err(ipc("creating the control server port"))?;
     let wake_server_service = node
         .service_builder(&name(&names.wake_server)?)
         .event()
@@ -293,8 +381,13 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .notifier_builder()
         .create()
         .map_err(ipc("creating the wake-clients notifier"))?;
+    let watcher = config
+        .reload_poll
+        .map(|poll| crate::reload::spawn(registry.clone(), poll, stop.clone()));
     let mut state = State {
-        registry: crate::registry::Registry::new(served),
+        registry,
+        answered_version: first_version,
+        control_server,
         stats: Stats::new(),
         obs_dim,
         act_dim,
@@ -314,7 +407,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         pin_to(cpu);
     }
     tracing::info!(service = %config.service, wait = config.wait.name(), max_clients = config.max_clients, "serving");
-    match config.wait {
+    let result = match config.wait {
         WaitMode::Spin => spin_loop(&node, &mut state, &stop),
         WaitMode::Block => {
             let listener = wake_server_service
@@ -323,7 +416,12 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 .map_err(ipc("creating the wake-server listener"))?;
             block_loop(&node, &mut state, &listener, config.block_spin, &stop)
         }
-    }?;
+    };
+    stop.store(true, Ordering::Relaxed);
+    if let Some(w) = watcher {
+        let _ = w.join();
+    }
+    result?;
     tracing::info!(
         requests = state.stats.requests,
         errors = state.stats.total_errors(),
@@ -379,6 +477,7 @@ fn block_loop(
                     let _ = listener.try_wait(|_| {});
                     s.serve_all();
                     s.serve_status();
+                    s.serve_control();
                     // while requests come back to back, stay awake briefly to catch the next
                     // one without a wake-up; a fixed-rate loop (gaps well above the window)
                     // gets none, since polling there only delays the woken client

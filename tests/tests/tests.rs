@@ -6,6 +6,8 @@ mod corpus;
 mod golden;
 /// `act` allocates nothing in steady state.
 mod no_alloc;
+/// Hot reload: versions swapped under load, faulty files rejected, pin / unpin / rollback.
+mod reload;
 /// Write → read round trips and the atomic writer.
 mod roundtrip;
 /// The server as a child process with real clients: correctness under load, bad input,

@@ -298,7 +298,7 @@ pub struct ControlResponse {
     pub swaps: u64,
     /// Files rejected since start.
     pub rejected_files: u64,
-    /// The newest [`MAX_LISTED_VERSIONS`] versions, newest first.
+    /// Up to [`MAX_LISTED_VERSIONS`] versions: rejected files first, then newest first.
     pub versions: [VersionEntry; MAX_LISTED_VERSIONS],
 }
 

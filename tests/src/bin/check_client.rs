@@ -1,7 +1,9 @@
 //! A controller process for end-to-end tests: sends seeded observations to a server and checks
-//! every answer against the in-process forward of the model file it is told the server serves.
-//! Prints one JSON line `{"ok", "wrong", "errors", "versions"}`; exits 0 iff all `n` requests
-//! were answered and none was wrong.
+//! every answer against the in-process forward of the model the answer says computed it:
+//! either the one `--model` file, or any version in `--models DIR` (hot reload). With
+//! `--monotonic`, versions must never go backwards. Runs `--n` requests, or until
+//! `--until-file` exists. Prints one JSON line `{"ok", "wrong", "errors", "versions"}`; exits 0
+//! iff every request was answered and none was wrong.
 #![forbid(unsafe_code)]
 
 use std::collections::BTreeSet;
@@ -15,6 +17,9 @@ use srpo_tests::Rng;
 struct Args {
     service: String,
     model: String,
+    models_dir: Option<String>,
+    until_file: Option<String>,
+    monotonic: bool,
     n: u64,
     seed: u64,
     wait: WaitMode,
@@ -28,6 +33,9 @@ fn parse() -> Result<Args, String> {
     let mut a = Args {
         service: String::new(),
         model: String::new(),
+        models_dir: None,
+        until_file: None,
+        monotonic: false,
         n: 1000,
         seed: 1,
         wait: WaitMode::Spin,
@@ -42,6 +50,9 @@ fn parse() -> Result<Args, String> {
         match flag.as_str() {
             "--service" => a.service = value()?,
             "--model" => a.model = value()?,
+            "--models" => a.models_dir = Some(value()?),
+            "--until-file" => a.until_file = Some(value()?),
+            "--monotonic" => a.monotonic = true,
             "--n" => a.n = value()?.parse().map_err(|e| format!("--n: {e}"))?,
             "--seed" => a.seed = value()?.parse().map_err(|e| format!("--seed: {e}"))?,
             "--wait" => a.wait = WaitMode::from_name(&value()?).ok_or("--wait spin|block")?,
@@ -57,6 +68,30 @@ fn parse() -> Result<Args, String> {
     Ok(a)
 }
 
+/// Every model version seen so far, loaded from the directory on first use.
+#[derive(Default)]
+struct Models {
+    by_version: std::collections::BTreeMap<u64, Policy>,
+}
+
+impl Models {
+    fn get(&mut self, version: u64, dir: Option<&str>) -> Option<&Policy> {
+        if !self.by_version.contains_key(&version)
+            && let Some(dir) = dir
+        {
+            let entries = std::fs::read_dir(dir).ok()?;
+            for e in entries.flatten() {
+                if let Ok(m) = ModelFile::read(e.path()) {
+                    self.by_version
+                        .entry(m.info.model_version)
+                        .or_insert_with(|| Policy::new(&m.policy));
+                }
+            }
+        }
+        self.by_version.get(&version)
+    }
+}
+
 fn main() -> std::process::ExitCode {
     let a = match parse() {
         Ok(a) => a,
@@ -65,14 +100,22 @@ fn main() -> std::process::ExitCode {
             return std::process::ExitCode::from(2);
         }
     };
-    let model = match ModelFile::read(&a.model) {
-        Ok(m) => m,
-        Err(e) => {
-            eprintln!("check_client: {e}");
-            return std::process::ExitCode::from(2);
+    let mut models = Models::default();
+    let fixed_version = if a.models_dir.is_none() {
+        match ModelFile::read(&a.model) {
+            Ok(m) => {
+                let v = m.info.model_version;
+                models.by_version.insert(v, Policy::new(&m.policy));
+                Some(v)
+            }
+            Err(e) => {
+                eprintln!("check_client: {e}");
+                return std::process::ExitCode::from(2);
+            }
         }
+    } else {
+        None
     };
-    let local = Policy::new(&model.policy);
     let opts = ClientOptions {
         wait: a.wait,
         timeout: Duration::from_millis(500),
@@ -91,29 +134,45 @@ fn main() -> std::process::ExitCode {
     let mut rng = Rng(a.seed);
     let (mut ok, mut wrong, mut errors) = (0u64, 0u64, 0u64);
     let mut versions = BTreeSet::new();
-    let mut want = vec![0.0f32; local.act_dim()];
-    let mut got = vec![0.0f32; local.act_dim()];
+    let (obs_dim, act_dim) = (client.obs_dim(), client.act_dim());
+    let mut want = vec![0.0f32; act_dim];
+    let mut got = vec![0.0f32; act_dim];
+    let mut last_version = 0u64;
     let start = Instant::now();
-    'requests: for _ in 0..a.n {
-        let obs = rng.vec(local.obs_dim(), 2.0);
-        if local.act(&obs, &mut want).is_err() {
-            wrong += 1;
-            continue;
+    let mut i = 0u64;
+    'requests: loop {
+        let done = match &a.until_file {
+            Some(f) => std::path::Path::new(f).exists(),
+            None => i >= a.n,
+        };
+        if done || start.elapsed() > a.budget {
+            break;
         }
+        i += 1;
+        let obs = rng.vec(obs_dim, 2.0);
         loop {
             match client.act_into(&obs, &mut got) {
                 Ok(answer) => {
-                    versions.insert(answer.model_version);
-                    let same = got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-6);
-                    if same && answer.model_version == model.info.model_version {
+                    let v = answer.model_version;
+                    versions.insert(v);
+                    let policy = match fixed_version {
+                        Some(f) if f != v => None,
+                        _ => models.get(v, a.models_dir.as_deref()),
+                    };
+                    let same = policy.is_some_and(|p| {
+                        p.act(&obs, &mut want).is_ok()
+                            && got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-6)
+                    });
+                    let backwards = a.monotonic && v < last_version;
+                    if same && !backwards {
                         ok += 1;
                     } else {
                         wrong += 1;
                         eprintln!(
-                            "wrong answer: {got:?} vs {want:?} (version {})",
-                            answer.model_version
+                            "wrong answer from version {v} (last {last_version}): {got:?} vs {want:?}"
                         );
                     }
+                    last_version = last_version.max(v);
                     break;
                 }
                 Err(e @ (ClientError::Timeout(_) | ClientError::ServerGone(_))) if a.retry => {
@@ -136,7 +195,10 @@ fn main() -> std::process::ExitCode {
         "{{\"ok\": {ok}, \"wrong\": {wrong}, \"errors\": {errors}, \"versions\": {:?}}}",
         versions.into_iter().collect::<Vec<_>>()
     );
-    if ok == a.n && wrong == 0 {
+    let expected = if a.until_file.is_some() { i } else { a.n };
+    if ok == expected && ok > 0 && wrong == 0 && errors == 0
+        || (a.retry && ok == expected && wrong == 0)
+    {
         std::process::ExitCode::SUCCESS
     } else {
         std::process::ExitCode::FAILURE

@@ -1,0 +1,61 @@
+//! The reload watcher: a thread that rescans the model directory when inotify reports a
+//! change (through `notify`), and on a polling interval as a fallback (network filesystems,
+//! a missed event, a directory removed and restored). The directory is watched, not the
+//! files: models arrive by atomic rename, which replaces the inode.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use notify::{RecursiveMode, Watcher};
+
+use crate::registry::Registry;
+
+/// Events closer together than this are one change (a writer's create + write + rename).
+const DEBOUNCE: Duration = Duration::from_millis(2);
+
+/// Watches `registry`'s directory until `stop` is set.
+pub fn spawn(registry: Arc<Registry>, poll: Duration, stop: Arc<AtomicBool>) -> JoinHandle<()> {
+    std::thread::Builder::new()
+        .name("srpo-reload".into())
+        .spawn(move || run(&registry, poll, &stop))
+        .unwrap_or_else(|e| {
+            tracing::error!(error = %e, "could not start the reload watcher; no hot reload");
+            std::thread::spawn(|| {})
+        })
+}
+
+fn run(registry: &Registry, poll: Duration, stop: &AtomicBool) {
+    let dir: PathBuf = registry.dir().to_path_buf();
+    let (tx, rx) = mpsc::channel();
+    let watcher = notify::recommended_watcher(move |event: notify::Result<notify::Event>| {
+        if event.is_ok() {
+            let _ = tx.send(());
+        }
+    })
+    .and_then(|mut w| w.watch(&dir, RecursiveMode::NonRecursive).map(|()| w));
+    let _watcher = match watcher {
+        Ok(w) => {
+            tracing::info!(dir = %dir.display(), poll_ms = poll.as_millis() as u64, "watching the model directory");
+            Some(w)
+        }
+        Err(e) => {
+            tracing::warn!(dir = %dir.display(), error = %e, "inotify unavailable; polling only");
+            None
+        }
+    };
+    while !stop.load(Ordering::Relaxed) {
+        match rx.recv_timeout(poll) {
+            Ok(()) => {
+                // coalesce the burst of events one write makes
+                while rx.recv_timeout(DEBOUNCE).is_ok() {}
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => std::thread::sleep(poll),
+        }
+        registry.rescan();
+    }
+}
