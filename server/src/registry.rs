@@ -147,6 +147,7 @@ pub struct Registry {
     act_dim: usize,
     swaps: AtomicU64,
     rejected: AtomicU64,
+    rejected_by_reason: Mutex<BTreeMap<&'static str, u64>>,
     last_swap_ns: AtomicU64,
 }
 
@@ -160,6 +161,7 @@ impl Registry {
         })?;
         let mut control = Control::default();
         let mut rejected = 0u64;
+        let mut initial_reasons = BTreeMap::new();
         let mut best: Option<(u64, PathBuf, ModelFile)> = None;
         for path in candidates(dir) {
             let Some(fp) = fingerprint(&path) else {
@@ -184,6 +186,7 @@ impl Registry {
                 }
                 Err(e) => {
                     rejected += 1;
+                    *initial_reasons.entry(category(&e)).or_insert(0) += 1;
                     log_rejected(&path, &reason_of(&e));
                     control.known.insert(
                         path,
@@ -216,6 +219,7 @@ impl Registry {
             act_dim,
             swaps: AtomicU64::new(0),
             rejected: AtomicU64::new(rejected),
+            rejected_by_reason: Mutex::new(initial_reasons),
             last_swap_ns: AtomicU64::new(0),
         };
         control.history.push(version);
@@ -242,6 +246,14 @@ impl Registry {
     /// Rejected files so far (each rejected content counted once).
     pub fn rejected(&self) -> u64 {
         self.rejected.load(Ordering::Relaxed)
+    }
+    /// Rejected files by reason category (truncated, checksum, non_finite, tensors, metadata,
+    /// dims, io, other).
+    pub fn rejected_by_reason(&self) -> BTreeMap<&'static str, u64> {
+        self.rejected_by_reason
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
     /// Time from noticing the newest swapped-in file to its first answer, ns.
     pub fn last_swap_ns(&self) -> u64 {
@@ -302,8 +314,14 @@ impl Registry {
                     version,
                     noticed: Instant::now(),
                 },
-                Err((version, reason)) => {
+                Err((version, kind, reason)) => {
                     self.rejected.fetch_add(1, Ordering::Relaxed);
+                    *self
+                        .rejected_by_reason
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .entry(kind)
+                        .or_insert(0) += 1;
                     log_rejected(&path, &reason);
                     Outcome::Rejected { version }
                 }
@@ -330,13 +348,14 @@ impl Registry {
         }
     }
 
-    /// Reads a file and checks it fits the service; `Err((version if known, reason))`.
-    fn validate(&self, path: &Path) -> Result<u64, (Option<u64>, String)> {
-        let m = ModelFile::read(path).map_err(|e| (None, reason_of(&e)))?;
+    /// Reads a file and checks it fits the service; `Err((version if known, category, reason))`.
+    fn validate(&self, path: &Path) -> Result<u64, (Option<u64>, &'static str, String)> {
+        let m = ModelFile::read(path).map_err(|e| (None, category(&e), reason_of(&e)))?;
         let (s, a) = (m.policy.obs_dim(), m.policy.act_dim());
         if (s, a) != (self.obs_dim, self.act_dim) {
             return Err((
                 Some(m.info.model_version),
+                "dims",
                 format!(
                     "dims obs {s} / act {a} do not match the service's obs {} / act {}",
                     self.obs_dim, self.act_dim
@@ -506,6 +525,30 @@ fn prepare(
     }
 }
 
+/// A short category for the rejected-files counters.
+fn category(e: &FormatError) -> &'static str {
+    use srpo_model_format::ParseError as P;
+    match e.parse_error() {
+        None => "io",
+        Some(P::DataTruncated { .. } | P::HeaderTruncated { .. } | P::TooShort { .. }) => {
+            "truncated"
+        }
+        Some(P::ChecksumMismatch { .. }) => "checksum",
+        Some(P::NonFinite { .. }) => "non_finite",
+        Some(P::ShapeMismatch { .. } | P::MissingTensor { .. } | P::UnexpectedTensor { .. }) => {
+            "tensors"
+        }
+        Some(
+            P::NoMetadata
+            | P::MissingKey { .. }
+            | P::InvalidValue { .. }
+            | P::WrongFormat { .. }
+            | P::UnsupportedFormatVersion { .. },
+        ) => "metadata",
+        Some(_) => "other",
+    }
+}
+
 fn reason_of(e: &FormatError) -> String {
     match e {
         FormatError::Invalid { error, .. } => error.to_string(),
@@ -515,4 +558,28 @@ fn reason_of(e: &FormatError) -> String {
 
 fn log_rejected(path: &Path, reason: &str) {
     tracing::warn!(file = %path.display(), %reason, "rejected model file");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_candidate;
+    use std::path::Path;
+
+    #[test]
+    fn temp_swap_and_hidden_files_are_never_candidates() {
+        for name in ["model-v00000001.safetensors", "policy.safetensors"] {
+            assert!(is_candidate(Path::new(name)), "{name}");
+        }
+        for name in [
+            ".model-v00000002.safetensors.Xy12.tmp", // write_atomic's temp file
+            ".model.safetensors.swp",                // vim
+            "model.safetensors~",                    // emacs backup
+            "model.safetensors.tmp",
+            "model.safetensors.part",
+            ".hidden.safetensors",
+            "notes.txt",
+        ] {
+            assert!(!is_candidate(Path::new(name)), "{name}");
+        }
+    }
 }

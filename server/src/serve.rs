@@ -275,8 +275,9 @@ impl State {
         }
         if let Some(every) = self.stats_interval {
             let clients = self.policy_service.dynamic_config().number_of_clients();
+            let version = self.registry.current().version;
             self.stats
-                .maybe_report(every, self.registry.current().version, clients);
+                .maybe_report(every, version, clients, &self.registry);
         }
     }
 }

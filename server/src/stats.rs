@@ -70,7 +70,13 @@ impl Stats {
     }
 
     /// Logs a report line if `interval` has passed since the last one.
-    pub fn maybe_report(&mut self, interval: Duration, model_version: u64, clients: usize) {
+    pub fn maybe_report(
+        &mut self,
+        interval: Duration,
+        model_version: u64,
+        clients: usize,
+        reload: &crate::registry::Registry,
+    ) {
         let elapsed = self.last_report.elapsed();
         if elapsed < interval {
             return;
@@ -89,6 +95,9 @@ impl Stats {
             p999_us = self.quantile_ns(0.999) as f64 / 1e3,
             model_version,
             clients,
+            swaps = reload.swaps(),
+            rejected_files = ?reload.rejected_by_reason(),
+            last_swap_ms = reload.last_swap_ns() as f64 / 1e6,
             "stats"
         );
         self.last_report = Instant::now();

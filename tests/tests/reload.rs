@@ -126,6 +126,13 @@ fn a_hundred_versions_swap_in_under_load_and_bad_files_never_serve() {
                     .unwrap_or_else(|e| panic!("{e}"));
                 faults.insert("wrong dims", v);
             }
+            70 => {
+                // an old, valid version truncated in place: rejected, nothing else changes
+                let old = models.path().join(default_file_name(10));
+                let b = std::fs::read(&old).unwrap_or_else(|e| panic!("{e}"));
+                std::fs::write(&old, &b[..b.len() - 100]).unwrap_or_else(|e| panic!("{e}"));
+                faults.insert("truncated in place", v);
+            }
             60 => {
                 let mut b = bytes(&model(1003, 60, &DIMS));
                 let last = b.len() - 1;
@@ -198,6 +205,7 @@ fn a_hundred_versions_swap_in_under_load_and_bad_files_never_serve() {
         ("nan.safetensors", "non-finite"),
         ("wrong-dims.safetensors", "do not match the service"),
         ("corrupt.safetensors", "sha256"),
+        ("model-v00000010.safetensors", "truncated"),
     ] {
         assert!(
             log.lines().any(|l| l.contains(file) && l.contains(reason)),
