@@ -111,6 +111,7 @@ fn run(cli: Cli) -> Result<()> {
         block_spin: Duration::from_micros(cli.block_spin_us),
         domain: cli.domain,
         iox_root: cli.iox_root,
+        ..ClientOptions::default()
     };
     let mut client = PolicyClient::connect(&cli.service, &opts)
         .with_context(|| format!("connecting to service {:?}", cli.service))?;

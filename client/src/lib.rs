@@ -84,6 +84,9 @@ pub struct ClientOptions {
     /// In block mode, poll this long for the answer before sleeping: the server usually
     /// answers within microseconds, and a sleep costs a wake-up. Zero sleeps at once.
     pub block_spin: Duration,
+    /// The (observation, action) widths this controller is written for: `connect` fails with
+    /// [`ClientError::DimMismatch`] if the service's differ. `None` accepts the service's.
+    pub expect_dims: Option<(usize, usize)>,
     /// iceoryx2 domain; must match the server's.
     pub domain: Option<String>,
     /// iceoryx2 root directory; must match the server's.
@@ -97,6 +100,7 @@ impl Default for ClientOptions {
             connect_timeout: Duration::from_secs(5),
             wait: WaitMode::Block,
             block_spin: Duration::ZERO,
+            expect_dims: None,
             domain: None,
             iox_root: None,
         }
@@ -261,6 +265,22 @@ impl PolicyClient {
                 .ok_or_else(|| ClientError::Ipc(format!("service attribute {key} missing")))
         };
         let (obs_dim, act_dim) = (dim(attr::OBS_DIM)?, dim(attr::ACT_DIM)?);
+        if let Some((want_obs, want_act)) = self.opts.expect_dims {
+            if want_obs != obs_dim {
+                return Err(ClientError::DimMismatch {
+                    what: "the service's obs_dim",
+                    expected: want_obs,
+                    found: obs_dim,
+                });
+            }
+            if want_act != act_dim {
+                return Err(ClientError::DimMismatch {
+                    what: "the service's act_dim",
+                    expected: want_act,
+                    found: act_dim,
+                });
+            }
+        }
         if act_dim > MAX_ACT {
             return Err(ClientError::DimMismatch {
                 what: "act_dim",

@@ -177,6 +177,24 @@ fn bad_requests_get_typed_errors_and_the_server_keeps_serving() {
     assert_eq!(s.errors_deadline, 1);
     assert_eq!(s.errors, 5);
     assert_eq!(s.model_version, 5);
+    // a controller written for other dims fails at connect time, saying which
+    let opts = srpo_client::ClientOptions {
+        expect_dims: Some((17, 6)),
+        ..env.client_options(WaitMode::Block)
+    };
+    let err = PolicyClient::connect("t/bad", &opts).expect_err("dims differ");
+    assert_eq!(
+        err,
+        ClientError::DimMismatch {
+            what: "the service's obs_dim",
+            expected: 17,
+            found: 11
+        }
+    );
+    assert!(
+        err.to_string().contains("obs_dim is 11, expected 17"),
+        "{err}"
+    );
 }
 
 #[test]

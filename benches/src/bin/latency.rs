@@ -522,8 +522,8 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                 } else {
                     WaitMode::Block
                 },
-                block_spin: if v.path == "srpo" && v.adaptive {
-                    Duration::from_micros(20)
+                block_spin: if v.adaptive {
+                    Duration::from_micros(cli.client_block_spin_us)
                 } else {
                     Duration::ZERO
                 },
@@ -531,6 +531,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                 timeout: Duration::from_secs(5),
                 domain: Some(ctx.domain.clone()),
                 iox_root: Some(root.clone()),
+                ..ClientOptions::default()
             };
             let result = (|| -> Result<()> {
                 let mut c = PolicyClient::connect(&service, &opts)?;
