@@ -13,6 +13,8 @@ server_pid=""
 cleanup() {
     if [ -n "$server_pid" ]; then kill -TERM "$server_pid" 2>/dev/null || true; wait "$server_pid" 2>/dev/null || true; fi
     rm -rf "$work"
+    # the domain's iceoryx2 management segment (its servers removed their own resources)
+    rm -f /dev/shm/srpo_"${domain}"_*
 }
 trap cleanup EXIT
 

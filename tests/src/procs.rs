@@ -75,6 +75,13 @@ impl IoxEnv {
             self.root().display().to_string(),
         ]
     }
+    /// Removes the iceoryx2 files this domain left in `/dev/shm` (a killed process leaves its
+    /// segments; every domain leaves its management segment). Only once no process of the
+    /// domain runs.
+    pub fn remove_leftovers(&self) {
+        remove_shm_leftovers(&self.domain);
+    }
+
     /// Client options in this domain.
     pub fn client_options(&self, wait: WaitMode) -> ClientOptions {
         ClientOptions {
@@ -86,8 +93,29 @@ impl IoxEnv {
     }
 }
 
-/// A child process that is killed (SIGKILL) and reaped when dropped, so no zombie keeps
-/// iceoryx2 from seeing it dead.
+impl Drop for IoxEnv {
+    fn drop(&mut self) {
+        // declared before the processes of a test, so dropped after them
+        self.remove_leftovers();
+    }
+}
+
+/// Removes `/dev/shm/srpo_<domain>_*`, the shared memory of an iceoryx2 domain (see
+/// `srpo_wire::iceoryx_config`). Call it only when no process of the domain runs.
+pub fn remove_shm_leftovers(domain: &str) {
+    let prefix = format!("srpo_{domain}_");
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// A child process that is stopped and reaped when dropped (servers get SIGTERM first so they
+/// remove their resources; anything else SIGKILL), so no zombie keeps iceoryx2 from seeing it
+/// dead.
 #[derive(Debug)]
 pub struct Proc {
     /// The child.
@@ -160,7 +188,11 @@ impl Proc {
 impl Drop for Proc {
     fn drop(&mut self) {
         if let Ok(None) = self.child.try_wait() {
-            self.kill9();
+            if self.name == "srpo-server" {
+                self.terminate(Duration::from_secs(3));
+            } else {
+                self.kill9();
+            }
         }
     }
 }

@@ -32,7 +32,8 @@ use srpo_wire::{
 ///
 /// Every measurement block starts its server process, warms up, times N requests one at a
 /// time from this process, and stops the server, so no idle spinning server steals CPU from
-/// another variant. Variants are interleaved (A B C … A B C …) over the rounds.
+/// another variant. Variants are interleaved over the rounds, the order rotated and reversed
+/// every other round; report the per-round medians next to the pooled percentiles.
 #[derive(Debug, Parser)]
 #[command(name = "srpo-latency", version, about, long_about)]
 struct Cli {
@@ -408,8 +409,15 @@ fn orchestrate(cli: &Cli) -> Result<()> {
     let budget = Duration::from_secs(cli.max_seconds);
     'rounds: for round in 0..cli.rounds {
         for k in 0..rows.len() {
-            // rotate the order each round so no variant always runs first
-            let i = (k + round) % rows.len();
+            // rotate the order each round and reverse it every other round, so no variant
+            // always runs first or always follows the same neighbour (a spinning server
+            // measurably slows the next blocking variant on this VM)
+            let rotated = (k + round) % rows.len();
+            let i = if round % 2 == 1 {
+                rows.len() - 1 - rotated
+            } else {
+                rotated
+            };
             if started.elapsed() > budget {
                 eprintln!("time budget reached; reporting what was measured");
                 break 'rounds;
@@ -423,6 +431,7 @@ fn orchestrate(cli: &Cli) -> Result<()> {
                 v.transport.name(),
                 v.obs
             );
+            std::thread::sleep(Duration::from_millis(200)); // let the previous server's CPU settle
             let h = measure(&mut ctx, &v, cli, Duration::from_micros(cli.gap_us))
                 .with_context(|| format!("{v:?}"))?;
             rows[i]
@@ -431,6 +440,7 @@ fn orchestrate(cli: &Cli) -> Result<()> {
             rows[i].hist.add(&h).map_err(|e| anyhow!("{e:?}"))?;
         }
     }
+    srpo_tests::procs::remove_shm_leftovers(&ctx.domain);
     report(&rows, cli)?;
     Ok(())
 }

@@ -62,6 +62,7 @@ fn main() -> Result<()> {
     };
     write(1)?;
     let domain = format!("swap{}", std::process::id());
+    let shm_domain = domain.clone();
     let root = dir.path().join("iox");
     let mut server = Command::new(&server_bin)
         .arg("--models")
@@ -130,6 +131,7 @@ fn main() -> Result<()> {
         .status();
     let _ = server.wait();
     let _ = querier.join();
+    srpo_tests::procs::remove_shm_leftovers(&shm_domain);
     lat_ms.sort_by(f64::total_cmp);
     let q = |p: f64| lat_ms[((lat_ms.len() - 1) as f64 * p) as usize];
     println!(
