@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use srpo_client::{
     ClientOptions, ControlOp, ControlResponse, PolicyClient, VersionState, WaitMode,
@@ -30,8 +30,9 @@ struct Cli {
     /// spin: busy-poll for the answer (lowest latency); block: sleep until woken.
     #[arg(long, default_value = "block", value_parser = ["spin", "block"], global = true)]
     wait: String,
-    /// Block mode: poll this many µs for the answer before sleeping (0: sleep at once).
-    #[arg(long, default_value_t = 0, global = true)]
+    /// Block mode: while requests go back to back, poll this many µs for each answer before
+    /// sleeping (0: always sleep at once).
+    #[arg(long, default_value_t = 20, global = true)]
     block_spin_us: u64,
     /// Longest wait for one answer, ms.
     #[arg(long, default_value_t = 1000, global = true)]
@@ -117,7 +118,7 @@ fn run(cli: Cli) -> Result<()> {
         .with_context(|| format!("connecting to service {:?}", cli.service))?;
     match cli.command {
         Command::Act { obs, json } => {
-            let obs = parse_obs(&obs)?;
+            let obs = srpo_wire::parse_observation(&obs).map_err(anyhow::Error::msg)?;
             let a = client.act(&obs)?;
             if json {
                 println!(
@@ -239,20 +240,4 @@ fn print_versions(r: &ControlResponse, json: bool) {
     for (v, s) in rows {
         println!("  {v:>10}  {s}");
     }
-}
-
-fn parse_obs(text: &str) -> Result<Vec<f32>> {
-    text.split(',')
-        .enumerate()
-        .map(|(i, s)| {
-            let v: f32 = s
-                .trim()
-                .parse()
-                .with_context(|| format!("--obs value {} ({s:?}) is not a number", i + 1))?;
-            if !v.is_finite() {
-                bail!("--obs value {} is {v}; observations must be finite", i + 1);
-            }
-            Ok(v)
-        })
-        .collect()
 }

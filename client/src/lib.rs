@@ -81,8 +81,10 @@ pub struct ClientOptions {
     pub connect_timeout: Duration,
     /// Spin (lowest latency) or block (no CPU while waiting) for answers.
     pub wait: WaitMode,
-    /// In block mode, poll this long for the answer before sleeping: the server usually
-    /// answers within microseconds, and a sleep costs a wake-up. Zero sleeps at once.
+    /// In block mode, while this client sends back to back (its previous request less than
+    /// four windows ago), poll this long for the answer before sleeping: the server usually
+    /// answers within microseconds, and a sleep costs a wake-up. A fixed-rate loop with larger
+    /// gaps sleeps at once (polling there delays the server woken on this CPU). Zero: never.
     pub block_spin: Duration,
     /// The (observation, action) widths this controller is written for: `connect` fails with
     /// [`ClientError::DimMismatch`] if the service's differ. `None` accepts the service's.
@@ -99,7 +101,7 @@ impl Default for ClientOptions {
             timeout: Duration::from_secs(1),
             connect_timeout: Duration::from_secs(5),
             wait: WaitMode::Block,
-            block_spin: Duration::ZERO,
+            block_spin: Duration::from_micros(20),
             expect_dims: None,
             domain: None,
             iox_root: None,
@@ -181,6 +183,7 @@ pub struct PolicyClient {
     obs_dim: usize,
     act_dim: usize,
     seq: u64,
+    last_request: Option<Instant>,
 }
 
 impl std::fmt::Debug for PolicyClient {
@@ -211,6 +214,7 @@ impl PolicyClient {
             obs_dim: 0,
             act_dim: 0,
             seq: 0,
+            last_request: None,
         };
         let deadline = Instant::now() + opts.connect_timeout;
         loop {
@@ -436,7 +440,17 @@ impl PolicyClient {
         }
         self.seq += 1;
         let seq = self.seq;
-        let (timeout, block_spin) = (self.opts.timeout, self.opts.block_spin);
+        let timeout = self.opts.timeout;
+        let now = Instant::now();
+        let back_to_back = self
+            .last_request
+            .is_some_and(|t| now.duration_since(t) < self.opts.block_spin * 4);
+        self.last_request = Some(now);
+        let block_spin = if back_to_back {
+            self.opts.block_spin
+        } else {
+            Duration::ZERO
+        };
         let conn = self.connection()?;
         let mut req = conn
             .port

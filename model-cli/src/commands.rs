@@ -105,20 +105,7 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
 }
 
 fn parse_obs(text: &str, want: usize) -> Result<Vec<f32>> {
-    let obs = text
-        .split(',')
-        .enumerate()
-        .map(|(i, s)| {
-            let v: f32 = s
-                .trim()
-                .parse()
-                .with_context(|| format!("--obs value {} ({s:?}) is not a number", i + 1))?;
-            if !v.is_finite() {
-                bail!("--obs value {} is {v}; observations must be finite", i + 1);
-            }
-            Ok(v)
-        })
-        .collect::<Result<Vec<f32>>>()?;
+    let obs = srpo_wire::parse_observation(text).map_err(anyhow::Error::msg)?;
     if obs.len() != want {
         bail!("--obs has {} values, the model takes {want}", obs.len());
     }

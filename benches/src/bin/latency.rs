@@ -53,7 +53,7 @@ struct Cli {
     #[arg(long, default_value_t = 50)]
     server_block_spin_us: u64,
     /// Client's block_spin in the adaptive block variant, µs.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 20)]
     client_block_spin_us: u64,
     /// Sleep this many µs between requests (1000 = a 1 kHz control loop; 0 = back to back).
     #[arg(long, default_value_t = 0)]
