@@ -1,5 +1,5 @@
 //! Support for the integration tests: the committed fixtures under `testdata/`, a seeded RNG,
-//! and small generated models. Nothing here reads `../shared`.
+//! and small generated models. Nothing here reads outside the repository.
 #![forbid(unsafe_code)]
 
 pub mod procs;
