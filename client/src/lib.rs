@@ -23,6 +23,7 @@ use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 pub use srpo_wire::{ControlOp, ControlResponse, ServerStatus, Status, VersionState, WaitMode};
 use srpo_wire::{
@@ -317,7 +318,11 @@ impl PolicyClient {
                 .service_builder(&name)
                 .event()
                 .open()
-                .map_err(ipc("opening an event service"))
+                .map_err(|e| match e {
+                    // a server still starting (or one that died) has not got it yet
+                    EventOpenError::DoesNotExist => gone(),
+                    other => ClientError::Ipc(format!("opening event {n:?}: {other:?}")),
+                })
         };
         // the server may block while this client spins, or the other way round: wake it
         // whenever it listens, and listen only when this client blocks

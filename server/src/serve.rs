@@ -334,10 +334,6 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 names.policy
             ))
         })?;
-    let server = policy_service
-        .server_builder()
-        .create()
-        .map_err(ipc("creating the policy server port"))?;
     let status_service = node
         .service_builder(&name(&names.status)?)
         .request_response::<StatusRequest, ServerStatus>()
@@ -382,6 +378,11 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .notifier_builder()
         .create()
         .map_err(ipc("creating the wake-clients notifier"))?;
+    // the policy port last: a client that sees a server may rely on every side service
+    let server = policy_service
+        .server_builder()
+        .create()
+        .map_err(ipc("creating the policy server port"))?;
     let watcher = config
         .reload_poll
         .map(|poll| crate::reload::spawn(registry.clone(), poll, stop.clone()));

@@ -231,7 +231,6 @@ fn serve_echo_iox(
         .request_user_header::<RequestHeader>()
         .open_or_create_with_attributes(&attrs)
         .map_err(|x| e(&x))?;
-    let server = svc.server_builder().create().map_err(|x| e(&x))?;
     let wake_server = node
         .service_builder(&sname(&names.wake_server)?)
         .event()
@@ -246,6 +245,8 @@ fn serve_echo_iox(
         .notifier_builder()
         .create()
         .map_err(|x| e(&x))?;
+    // the server port last, so a client that sees it finds the events too
+    let server = svc.server_builder().create().map_err(|x| e(&x))?;
     let listener = match wait {
         "block" => Some(wake_server.listener_builder().create().map_err(|x| e(&x))?),
         _ => None,
