@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use srpo_client::{ClientError, ClientOptions, PolicyClient, WaitMode};
+use srpo_client::{ClientError, ClientOptions, PolicyClient, Status, WaitMode};
 
 /// Run a fixed-rate control loop against an srpo-server.
 #[derive(Debug, Parser)]
@@ -55,7 +55,7 @@ fn main() -> Result<()> {
     let mut state: Vec<f32> = (0..obs_dim).map(|i| (i as f32 * 0.37).sin()).collect();
     let mut action = vec![0.0f32; act_dim];
     let mut latency = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
-    let (mut overruns, mut failures) = (0u64, 0u64);
+    let (mut overruns, mut failures, mut late) = (0u64, 0u64, 0u64);
     let mut versions = std::collections::BTreeSet::new();
     let start = Instant::now();
     for tick in 0..args.ticks {
@@ -67,6 +67,8 @@ fn main() -> Result<()> {
                 latency.saturating_record(t.elapsed().as_nanos() as u64);
                 versions.insert(answer.model_version);
             }
+            // the tick itself started too late (the OS woke us late): the action is stale
+            Err(ClientError::Rejected(Status::DeadlineExpired)) => late += 1,
             Err(ClientError::Timeout(_) | ClientError::Rejected(_)) => failures += 1,
             Err(e) => return Err(e.into()),
         }
@@ -91,7 +93,7 @@ fn main() -> Result<()> {
         latency.len()
     );
     println!(
-        "ticks overrun: {overruns}, failed requests: {failures}, model versions: {versions:?}, wall {:.2} s",
+        "ticks overrun: {overruns}, deadline expired before serving: {late}, failed requests: {failures}, model versions: {versions:?}, wall {:.2} s",
         start.elapsed().as_secs_f64()
     );
     Ok(())

@@ -48,7 +48,11 @@ fn controller_runs_its_loop_against_a_real_server() {
             .and_then(|t| t.parse().ok())
             .unwrap_or_else(|| panic!("no {key:?} in {out}"))
     };
-    assert_eq!(num("over ") + num("failed requests: "), 500, "{out}");
+    assert_eq!(
+        num("over ") + num("deadline expired before serving: ") + num("failed requests: "),
+        500,
+        "{out}"
+    );
     assert!(num("over ") > 0, "{out}");
     assert!(out.contains("model versions: {1}"), "{out}");
 }
