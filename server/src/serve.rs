@@ -334,30 +334,10 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 names.policy
             ))
         })?;
-    let status_service = node
-        .service_builder(&name(&names.status)?)
-        .request_response::<StatusRequest, ServerStatus>()
-        .max_clients(config.max_clients)
-        .max_servers(2)
-        .max_nodes(config.max_clients + 8)
-        .open_or_create()
-        .map_err(ipc("opening the status service"))?;
-    let status_server = status_service
-        .server_builder()
-        .create()
-        .map_err(ipc("creating the status server port"))?;
-    let control_service = node
-        .service_builder(&name(&names.control)?)
-        .request_response::<ControlRequest, ControlResponse>()
-        .max_clients(config.max_clients)
-        .max_servers(2)
-        .max_nodes(config.max_clients + 8)
-        .open_or_create()
-        .map_err(ipc("opening the control service"))?;
-    let control_server = control_service
-        .server_builder()
-        .create()
-        .map_err(ipc("creating the control server port"))?;
+    let status_server: StatusServer =
+        side_server(&node, &name(&names.status)?, config.max_clients, "status")?;
+    let control_server: ControlServer =
+        side_server(&node, &name(&names.control)?, config.max_clients, "control")?;
     let wake_server_service = node
         .service_builder(&name(&names.wake_server)?)
         .event()
@@ -430,6 +410,29 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         "stopped"
     );
     Ok(())
+}
+
+/// The server port of a side service (status, control): fixed-size request and response.
+fn side_server<Req, Resp>(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    max_clients: usize,
+    what: &str,
+) -> Result<Server<ipc::Service, Req, (), Resp, ()>, ServeError>
+where
+    Req: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+    Resp: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    node.service_builder(name)
+        .request_response::<Req, Resp>()
+        .max_clients(max_clients)
+        .max_servers(2)
+        .max_nodes(max_clients + 8)
+        .open_or_create()
+        .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?
+        .server_builder()
+        .create()
+        .map_err(|e| ServeError::Ipc(format!("creating the {what} server port: {e:?}")))
 }
 
 fn spin_loop(
