@@ -5,13 +5,29 @@ use std::time::{Instant, SystemTime};
 
 use anyhow::{Context, Result, bail};
 use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_pth, read_state_dict};
-use srpo_model_format::{ModelFile, ModelInfo, default_file_name, hex_sha256, rfc3339_utc};
+use srpo_model_format::{
+    FormatError, ModelFile, ModelInfo, default_file_name, hex_sha256, rfc3339_utc,
+};
 use srpo_policy::{Kernel, Policy};
 
 pub fn inspect(path: &Path, json: bool) -> Result<()> {
+    let limit = srpo_model_format::Limits::default().max_file_bytes;
+    let len = std::fs::metadata(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .len();
+    if len > limit {
+        bail!(
+            "{}: {len} bytes, over the {limit}-byte model file limit",
+            path.display()
+        );
+    }
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let file_sha = hex_sha256(&bytes);
-    let m = ModelFile::read(path)?;
+    // validate the bytes already read (one read, and the checksum is of what was validated)
+    let m = ModelFile::parse(&bytes).map_err(|error| FormatError::Invalid {
+        path: path.to_path_buf(),
+        error,
+    })?;
     let p = &m.policy;
     let components: Vec<&str> = [
         m.behavior.as_ref().map(|_| "behavior"),

@@ -109,8 +109,35 @@ fn fingerprint(path: &Path) -> Option<Fingerprint> {
 /// One file of the directory as last validated.
 #[derive(Debug, Clone)]
 enum Outcome {
-    Valid { version: u64, noticed: Instant },
-    Rejected { version: Option<u64> },
+    Valid {
+        version: u64,
+        dims: (usize, usize),
+        noticed: Instant,
+    },
+    Rejected {
+        version: Option<u64>,
+    },
+}
+
+/// Why a file cannot be served: its version if it could be read, a counter category, the
+/// reason for the log.
+#[derive(Debug)]
+struct Rejection {
+    version: Option<u64>,
+    kind: &'static str,
+    reason: String,
+}
+
+fn dims_of(m: &ModelFile) -> (usize, usize) {
+    (m.policy.obs_dim(), m.policy.act_dim())
+}
+
+fn dims_rejection(version: u64, (s, a): (usize, usize), (so, ao): (usize, usize)) -> Rejection {
+    Rejection {
+        version: Some(version),
+        kind: "dims",
+        reason: format!("dims obs {s} / act {a} do not match the service's obs {so} / act {ao}"),
+    }
 }
 
 #[derive(Debug)]
@@ -152,80 +179,86 @@ pub struct Registry {
 }
 
 impl Registry {
-    /// Scans `dir` and serves its highest valid version. The first model fixes the service's
-    /// dims; later files of other dims are rejected.
+    /// Scans `dir` and serves its highest valid version. That model fixes the service's dims;
+    /// files of other dims are rejected, now and later. Every file is read once.
     pub fn open(dir: &Path, kernel: Option<Kernel>) -> Result<Self, LoadError> {
         std::fs::read_dir(dir).map_err(|error| LoadError::Dir {
             path: dir.to_path_buf(),
             error,
         })?;
         let mut control = Control::default();
-        let mut rejected = 0u64;
-        let mut initial_reasons = BTreeMap::new();
-        let mut best: Option<(u64, PathBuf, ModelFile)> = None;
+        let mut rejections = Vec::new();
+        let mut best: Option<(PathBuf, ModelFile)> = None;
         for path in candidates(dir) {
             let Some(fp) = fingerprint(&path) else {
                 continue;
             };
-            match ModelFile::read(&path) {
+            let outcome = match ModelFile::read(&path) {
                 Ok(m) => {
-                    let v = m.info.model_version;
-                    control.known.insert(
-                        path.clone(),
-                        Known {
-                            fingerprint: fp,
-                            outcome: Outcome::Valid {
-                                version: v,
-                                noticed: Instant::now(),
-                            },
-                        },
-                    );
-                    if best.as_ref().is_none_or(|(bv, ..)| v > *bv) {
-                        best = Some((v, path, m));
+                    let outcome = Outcome::Valid {
+                        version: m.info.model_version,
+                        dims: dims_of(&m),
+                        noticed: Instant::now(),
+                    };
+                    let newer = best
+                        .as_ref()
+                        .is_none_or(|(_, b)| m.info.model_version > b.info.model_version);
+                    if newer {
+                        best = Some((path.clone(), m));
                     }
+                    outcome
                 }
                 Err(e) => {
-                    rejected += 1;
-                    *initial_reasons.entry(category(&e)).or_insert(0) += 1;
-                    log_rejected(&path, &reason_of(&e));
-                    control.known.insert(
-                        path,
-                        Known {
-                            fingerprint: fp,
-                            outcome: Outcome::Rejected { version: None },
-                        },
-                    );
+                    rejections.push((path.clone(), rejection_of(&e)));
+                    Outcome::Rejected { version: None }
                 }
-            }
+            };
+            control.known.insert(
+                path,
+                Known {
+                    fingerprint: fp,
+                    outcome,
+                },
+            );
         }
-        let (version, path, model) = best.ok_or_else(|| LoadError::NoModel {
+        let (path, model) = best.ok_or_else(|| LoadError::NoModel {
             path: dir.to_path_buf(),
-            rejected: rejected as usize,
+            rejected: rejections.len(),
         })?;
         let policy = prepare(&model, kernel)?;
-        let (obs_dim, act_dim) = (policy.obs_dim(), policy.act_dim());
-        // files of other dims than the first model's can never be served on this service
-        let mut registry = Registry {
+        let service_dims = (policy.obs_dim(), policy.act_dim());
+        for (p, k) in &mut control.known {
+            if let Outcome::Valid { version, dims, .. } = k.outcome
+                && dims != service_dims
+            {
+                rejections.push((p.clone(), dims_rejection(version, dims, service_dims)));
+                k.outcome = Outcome::Rejected {
+                    version: Some(version),
+                };
+            }
+        }
+        let version = model.info.model_version;
+        control.history.push(version);
+        let registry = Registry {
             current: ArcSwap::from_pointee(Served {
                 policy,
                 version,
                 path,
                 noticed: Instant::now(),
             }),
-            control: Mutex::new(Control::default()),
+            control: Mutex::new(control),
             dir: dir.to_path_buf(),
             kernel,
-            obs_dim,
-            act_dim,
+            obs_dim: service_dims.0,
+            act_dim: service_dims.1,
             swaps: AtomicU64::new(0),
-            rejected: AtomicU64::new(rejected),
-            rejected_by_reason: Mutex::new(initial_reasons),
+            rejected: AtomicU64::new(0),
+            rejected_by_reason: Mutex::new(BTreeMap::new()),
             last_swap_ns: AtomicU64::new(0),
         };
-        control.history.push(version);
-        registry.control = Mutex::new(control);
-        // re-check the others against the now fixed dims
-        registry.rescan_inner(true);
+        for (p, r) in &rejections {
+            registry.count_rejection(p, r);
+        }
         Ok(registry)
     }
 
@@ -283,13 +316,11 @@ impl Registry {
     /// not retried), vanished ones forgotten, and the target version (the pin, else the highest
     /// valid one) is swapped in if it is not the one served.
     pub fn rescan(&self) {
-        self.rescan_inner(false);
-    }
-
-    fn rescan_inner(&self, quiet_initial: bool) {
         let mut control = self.lock();
         let paths = candidates(&self.dir);
         control.known.retain(|p, _| paths.contains(p));
+        // the newest model validated in this scan, kept so a swap to it needs no second read
+        let mut fresh: Option<(PathBuf, ModelFile)> = None;
         for path in paths {
             let Some(fp) = fingerprint(&path) else {
                 continue;
@@ -297,40 +328,32 @@ impl Registry {
             if control
                 .known
                 .get(&path)
-                .is_some_and(|k| k.fingerprint == fp && !quiet_initial)
+                .is_some_and(|k| k.fingerprint == fp)
             {
                 continue;
             }
-            if quiet_initial
-                && control
-                    .known
-                    .get(&path)
-                    .is_some_and(|k| matches!(k.outcome, Outcome::Rejected { .. }))
-            {
-                continue; // already counted and logged by `open`
-            }
-            let outcome = match self.validate(&path) {
-                Ok(version) => Outcome::Valid {
-                    version,
-                    noticed: Instant::now(),
-                },
-                Err((version, kind, reason)) => {
-                    self.rejected.fetch_add(1, Ordering::Relaxed);
-                    *self
-                        .rejected_by_reason
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .entry(kind)
-                        .or_insert(0) += 1;
-                    log_rejected(&path, &reason);
-                    Outcome::Rejected { version }
+            let outcome = match self.examine(&path) {
+                Ok(m) => {
+                    let version = m.info.model_version;
+                    tracing::info!(file = %path.display(), model_version = version, "new model file");
+                    let outcome = Outcome::Valid {
+                        version,
+                        dims: dims_of(&m),
+                        noticed: Instant::now(),
+                    };
+                    if fresh
+                        .as_ref()
+                        .is_none_or(|(_, f)| version > f.info.model_version)
+                    {
+                        fresh = Some((path.clone(), m));
+                    }
+                    outcome
+                }
+                Err(r) => {
+                    self.count_rejection(&path, &r);
+                    Outcome::Rejected { version: r.version }
                 }
             };
-            if let Outcome::Valid { version, .. } = outcome
-                && !quiet_initial
-            {
-                tracing::info!(file = %path.display(), model_version = version, "new model file");
-            }
             control.known.insert(
                 path,
                 Known {
@@ -342,45 +365,64 @@ impl Registry {
         let target = control.pinned.or_else(|| highest_valid(&control));
         if let Some(v) = target
             && v != self.current().version
-            && let Err(e) = self.swap_to(&mut control, v)
         {
-            tracing::warn!(error = %e, "keeping version {} serving", self.current().version);
+            let preloaded = fresh.filter(|(_, m)| m.info.model_version == v);
+            if let Err(e) = self.swap_to(&mut control, v, preloaded) {
+                tracing::warn!(error = %e, "keeping version {} serving", self.current().version);
+            }
         }
     }
 
-    /// Reads a file and checks it fits the service; `Err((version if known, category, reason))`.
-    fn validate(&self, path: &Path) -> Result<u64, (Option<u64>, &'static str, String)> {
-        let m = ModelFile::read(path).map_err(|e| (None, category(&e), reason_of(&e)))?;
-        let (s, a) = (m.policy.obs_dim(), m.policy.act_dim());
-        if (s, a) != (self.obs_dim, self.act_dim) {
-            return Err((
-                Some(m.info.model_version),
-                "dims",
-                format!(
-                    "dims obs {s} / act {a} do not match the service's obs {} / act {}",
-                    self.obs_dim, self.act_dim
-                ),
-            ));
+    /// Reads a file and checks it fits the service.
+    fn examine(&self, path: &Path) -> Result<ModelFile, Rejection> {
+        let m = ModelFile::read(path).map_err(|e| rejection_of(&e))?;
+        let service = (self.obs_dim, self.act_dim);
+        if dims_of(&m) != service {
+            return Err(dims_rejection(m.info.model_version, dims_of(&m), service));
         }
-        Ok(m.info.model_version)
+        Ok(m)
     }
 
-    /// Loads, prepares and swaps in `version` (off the request path).
-    fn swap_to(&self, control: &mut Control, version: u64) -> Result<(), ControlError> {
-        let (path, noticed) = control
+    fn count_rejection(&self, path: &Path, r: &Rejection) {
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+        *self
+            .rejected_by_reason
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(r.kind)
+            .or_insert(0) += 1;
+        tracing::warn!(file = %path.display(), reason = %r.reason, "rejected model file");
+    }
+
+    /// Prepares and swaps in `version` (off the request path), from `preloaded` when it is
+    /// that version's freshly validated file, else reading the file again.
+    fn swap_to(
+        &self,
+        control: &mut Control,
+        version: u64,
+        preloaded: Option<(PathBuf, ModelFile)>,
+    ) -> Result<(), ControlError> {
+        let (known_path, noticed) = control
             .known
             .iter()
             .filter_map(|(p, k)| match k.outcome {
                 Outcome::Valid {
                     version: v,
                     noticed,
+                    ..
                 } if v == version => Some((p.clone(), noticed)),
                 _ => None,
             })
             .next_back()
             .ok_or(ControlError::UnknownVersion(version))?;
         let load = |reason: String| ControlError::Load { version, reason };
-        let model = ModelFile::read(&path).map_err(|e| load(reason_of(&e)))?;
+        let (path, model) = match preloaded {
+            Some(p) => p,
+            None => {
+                let m = ModelFile::read(&known_path).map_err(|e| load(reason_of(&e)))?;
+                (known_path, m)
+            }
+        };
         if model.info.model_version != version {
             return Err(load(format!("{} changed its version", path.display())));
         }
@@ -409,7 +451,7 @@ impl Registry {
             return Err(ControlError::UnknownVersion(version));
         }
         if self.current().version != version {
-            self.swap_to(&mut control, version)?;
+            self.swap_to(&mut control, version, None)?;
         }
         control.pinned = Some(version);
         tracing::info!(model_version = version, "pinned");
@@ -423,7 +465,7 @@ impl Registry {
         tracing::info!("unpinned");
         if let Some(v) = highest_valid(&control)
             && v != self.current().version
-            && let Err(e) = self.swap_to(&mut control, v)
+            && let Err(e) = self.swap_to(&mut control, v, None)
         {
             tracing::warn!(error = %e, "unpin: keeping the current version");
         }
@@ -549,15 +591,19 @@ fn category(e: &FormatError) -> &'static str {
     }
 }
 
+fn rejection_of(e: &FormatError) -> Rejection {
+    Rejection {
+        version: None,
+        kind: category(e),
+        reason: reason_of(e),
+    }
+}
+
 fn reason_of(e: &FormatError) -> String {
     match e {
         FormatError::Invalid { error, .. } => error.to_string(),
         other => other.to_string(),
     }
-}
-
-fn log_rejected(path: &Path, reason: &str) {
-    tracing::warn!(file = %path.display(), %reason, "rejected model file");
 }
 
 #[cfg(test)]

@@ -127,8 +127,6 @@ pub(crate) struct PackedLayer {
     pub in_dim: usize,
     pub out_dim: usize,
     pub out_pad: usize,
-    /// ReLU fused into the store; other activations run after the kernel.
-    pub relu: bool,
     pub activation: Activation,
     pub tiles: Vec<Tile>,
     pub bias: Vec<f32>,
@@ -177,13 +175,17 @@ impl PackedLayer {
             in_dim: l.in_dim,
             out_dim: l.out_dim,
             out_pad,
-            relu: activation == Activation::Relu,
             activation,
             tiles,
             bias,
             buf,
             start,
         }
+    }
+
+    /// ReLU is fused into the kernel's store; other activations run after it.
+    pub fn relu(&self) -> bool {
+        self.activation == Activation::Relu
     }
 
     pub fn weights(&self) -> &[f32] {
@@ -231,7 +233,7 @@ pub(crate) fn dense(
         // SAFETY: sizes are asserted above; the portable kernel needs no CPU feature.
         _ => unsafe { portable::dense(layer, x, idx, out) },
     }
-    if !layer.relu && layer.activation != Activation::Identity {
+    if !layer.relu() && layer.activation != Activation::Identity {
         for v in &mut out[..layer.out_dim] {
             *v = layer.activation.apply(*v);
         }
@@ -255,6 +257,7 @@ macro_rules! dense_kernel {
             out: &mut [f32],
         ) {
             let w = layer.weights();
+            let relu = layer.relu();
             for t in &layer.tiles {
                 let stride = t.nv * W;
                 // SAFETY: the tile's block `[in_dim][stride]` lies inside `w` (packing), bias
@@ -264,15 +267,15 @@ macro_rules! dense_kernel {
                     let bp = layer.bias.as_ptr().add(t.out0);
                     let op = out.as_mut_ptr().add(t.out0);
                     match t.nv {
-                        16 => tile::<16, 1>(wp, stride, x, idx, bp, op, layer.relu),
-                        8 => tile::<8, 1>(wp, stride, x, idx, bp, op, layer.relu),
-                        4 => tile::<4, 2>(wp, stride, x, idx, bp, op, layer.relu),
-                        2 => tile::<2, 4>(wp, stride, x, idx, bp, op, layer.relu),
+                        16 => tile::<16, 1>(wp, stride, x, idx, bp, op, relu),
+                        8 => tile::<8, 1>(wp, stride, x, idx, bp, op, relu),
+                        4 => tile::<4, 2>(wp, stride, x, idx, bp, op, relu),
+                        2 => tile::<2, 4>(wp, stride, x, idx, bp, op, relu),
                         nv => {
                             for j in 0..nv {
                                 tile::<1, 8>(
                                     wp.add(j * W), stride, x, idx, bp.add(j * W),
-                                    op.add(j * W), layer.relu,
+                                    op.add(j * W), relu,
                                 )
                             }
                         }
