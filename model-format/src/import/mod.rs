@@ -11,7 +11,10 @@ mod pth;
 mod state_dict;
 
 pub use pth::read_pth;
-pub use state_dict::{ImportOptions, model_from_state_dict, read_safetensors_state_dict};
+pub use state_dict::{
+    ImportOptions, behavior_from_state_dict, critic_from_state_dict, model_from_state_dict,
+    read_safetensors_state_dict,
+};
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -192,6 +192,69 @@ pub fn model_from_state_dict(
     Ok(model)
 }
 
+/// Reads a behaviour-model checkpoint on its own (upstream `behavior_ckpt*.pth`: the
+/// `SRPO_Behavior` state_dict, keys `diffusion_behavior.*`; the prefix is optional). Returns
+/// the validated component and its `(obs_dim, act_dim)`, inferred from the shapes.
+pub fn behavior_from_state_dict(
+    path: &Path,
+    tensors: BTreeMap<String, Tensor>,
+) -> Result<(ComponentWeights<BehaviorSpec>, usize, usize), ImportError> {
+    let layout = |reason: String| ImportError::Layout {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let t: BTreeMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix(BEHAVIOR_PREFIX).unwrap_or(&k).to_string(), v))
+        .collect();
+    let spec = infer_behavior(&t).map_err(layout)?;
+    let act = dim(&t, "main.out_fc.weight", 0).map_err(layout)?;
+    let obs = dim(&t, "main.fc.weight", 1)
+        .map_err(layout)?
+        .checked_sub(act + spec.cond)
+        .filter(|s| *s > 0)
+        .ok_or_else(|| layout("`main.fc.weight` is narrower than [x_t, s, t_emb]".into()))?;
+    let c =
+        ComponentWeights::new("behavior", spec, &spec.tensors(obs, act), t).map_err(|error| {
+            ImportError::Weights {
+                path: path.to_path_buf(),
+                error,
+            }
+        })?;
+    Ok((c, obs, act))
+}
+
+/// Reads an IQL critic checkpoint on its own (upstream `critic_ckpt*.pth`: the `IQL_Critic`
+/// state_dict, keys `q0.*`, `q0_target.*`, `vf.*`; a `critic.` prefix is optional). Returns the
+/// validated component and its `(obs_dim, act_dim)`, inferred from the shapes.
+pub fn critic_from_state_dict(
+    path: &Path,
+    tensors: BTreeMap<String, Tensor>,
+) -> Result<(ComponentWeights<CriticSpec>, usize, usize), ImportError> {
+    let layout = |reason: String| ImportError::Layout {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let t: BTreeMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix(CRITIC_PREFIX).unwrap_or(&k).to_string(), v))
+        .collect();
+    let spec = infer_critic(&t).map_err(layout)?;
+    let obs = dim(&t, "vf.v.0.weight", 1).map_err(layout)?;
+    let act = dim(&t, "q0.q1.0.weight", 1)
+        .map_err(layout)?
+        .checked_sub(obs)
+        .filter(|a| *a > 0)
+        .ok_or_else(|| layout("`q0.q1.0.weight` is narrower than [a, s]".into()))?;
+    let c = ComponentWeights::new("critic", spec, &spec.tensors(obs, act), t).map_err(|error| {
+        ImportError::Weights {
+            path: path.to_path_buf(),
+            error,
+        }
+    })?;
+    Ok((c, obs, act))
+}
+
 fn dim(t: &BTreeMap<String, Tensor>, name: &str, axis: usize) -> Result<usize, String> {
     t.get(name)
         .and_then(|t| t.shape.get(axis).copied())

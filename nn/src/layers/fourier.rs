@@ -1,0 +1,62 @@
+//! Gaussian Fourier time features: `[sin(2π t W), cos(2π t W)]` with a fixed random `W`.
+
+use crate::rng::Rng;
+use crate::tensor::Mat;
+
+/// SRPO's `GaussianFourierProjection`: `W ~ 30·N(0, 1)`, drawn once and stored with the
+/// model (it is never trained, and must be loaded rather than re-drawn).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GaussianFourier {
+    /// The frequencies.
+    pub w: Vec<f32>,
+}
+
+impl GaussianFourier {
+    /// Draws `n` frequencies with the given scale (SRPO: 30).
+    pub fn init(n: usize, scale: f32, rng: &mut Rng) -> Self {
+        GaussianFourier {
+            w: (0..n).map(|_| rng.normal() * scale).collect(),
+        }
+    }
+
+    /// `[2n, batch]` features for times `t` (sin rows first, then cos rows).
+    pub fn forward(&self, t: &[f32]) -> Mat {
+        let n = self.w.len();
+        let mut out = Mat::zeros(2 * n, t.len());
+        for (j, &tj) in t.iter().enumerate() {
+            let mut col = out.column_mut(j);
+            for (i, &w) in self.w.iter().enumerate() {
+                let u = phase(tj, w);
+                col[i] = u.sin();
+                col[n + i] = u.cos();
+            }
+        }
+        out
+    }
+
+    /// d loss / d t for each time, given d loss / d features.
+    pub fn backward(&self, t: &[f32], dy: &Mat) -> Vec<f32> {
+        let n = self.w.len();
+        t.iter()
+            .enumerate()
+            .map(|(j, &tj)| {
+                let col = dy.column(j);
+                self.w
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &w)| {
+                        let u = phase(tj, w);
+                        let du_dt = w * 2.0 * std::f32::consts::PI;
+                        du_dt * (col[i] * u.cos() - col[n + i] * u.sin())
+                    })
+                    .sum()
+            })
+            .collect()
+    }
+}
+
+/// `t · W · 2 · π` rounded in that order in f32, as upstream computes it (at |u| in the
+/// hundreds a different order changes sin/cos in the fifth digit).
+fn phase(t: f32, w: f32) -> f32 {
+    t * w * 2.0 * std::f32::consts::PI
+}

@@ -1,0 +1,87 @@
+//! `nn.Linear`: `y = W x + b`.
+
+use super::Param;
+use crate::rng::Rng;
+use crate::tensor::{Mat, Op, add_bias, add_row_sums, from_row_major, gemm, to_row_major};
+
+/// A fully connected layer with weight `[out, in]` and bias `[out, 1]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Linear {
+    /// Weight `[out, in]`.
+    pub w: Param,
+    /// Bias `[out, 1]`.
+    pub b: Param,
+}
+
+impl Linear {
+    /// PyTorch's default initialisation: weight and bias uniform in ±1/√in.
+    pub fn init(out_dim: usize, in_dim: usize, rng: &mut Rng) -> Self {
+        let bound = 1.0 / (in_dim as f32).sqrt();
+        let mut u = || (2.0 * rng.uniform() - 1.0) * bound;
+        let w = Mat::from_fn(out_dim, in_dim, |_, _| u());
+        let b = Mat::from_fn(out_dim, 1, |_, _| u());
+        Linear {
+            w: Param::new(w),
+            b: Param::new(b),
+        }
+    }
+
+    /// From PyTorch's row-major `[out, in]` weight and `[out]` bias.
+    pub fn from_torch(out_dim: usize, in_dim: usize, weight: &[f32], bias: &[f32]) -> Self {
+        Linear {
+            w: Param::new(from_row_major(out_dim, in_dim, weight)),
+            b: Param::new(Mat::from_column_slice(out_dim, 1, bias)),
+        }
+    }
+
+    /// The weight as PyTorch's row-major `[out, in]` buffer.
+    pub fn torch_weight(&self) -> Vec<f32> {
+        to_row_major(&self.w.value)
+    }
+
+    /// The bias as a flat buffer.
+    pub fn torch_bias(&self) -> Vec<f32> {
+        self.b.value.as_slice().to_vec()
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.w.value.nrows()
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.w.value.ncols()
+    }
+
+    /// `y = W x + b` for a `[in, batch]` input.
+    pub fn forward(&self, x: &Mat) -> Mat {
+        let mut y = Mat::zeros(self.out_dim(), x.ncols());
+        gemm(1.0, &self.w.value, Op::N, x, Op::N, 0.0, &mut y);
+        add_bias(&mut y, &self.b.value);
+        y
+    }
+
+    /// Accumulates `dW += dy xᵀ` and `db += Σ dy` for the input `x` of the forward pass.
+    pub fn backward_params(&mut self, x: &Mat, dy: &Mat) {
+        gemm(1.0, dy, Op::N, x, Op::T, 1.0, &mut self.w.grad);
+        add_row_sums(&mut self.b.grad, dy);
+    }
+
+    /// `dx = Wᵀ dy` (no parameter gradient; also what a frozen layer needs).
+    pub fn backward_input(&self, dy: &Mat) -> Mat {
+        let mut dx = Mat::zeros(self.in_dim(), dy.ncols());
+        gemm(1.0, &self.w.value, Op::T, dy, Op::N, 0.0, &mut dx);
+        dx
+    }
+
+    /// The layer's parameters, weight first.
+    pub fn params_mut(&mut self) -> [&mut Param; 2] {
+        [&mut self.w, &mut self.b]
+    }
+
+    /// The layer's parameters, weight first.
+    pub fn params(&self) -> [&Param; 2] {
+        [&self.w, &self.b]
+    }
+}

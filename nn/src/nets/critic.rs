@@ -1,0 +1,143 @@
+//! SRPO's IQL critic: twin Q on `[a, s]`, its Polyak target, and V on `s`.
+
+use std::collections::BTreeMap;
+
+use srpo_model_format::{Activation, ComponentWeights, CriticSpec, Tensor};
+
+use super::{LoadError, Mlp};
+use crate::layers::Param;
+use crate::rng::Rng;
+use crate::tensor::Mat;
+
+/// Two independent Q networks; the critic's value is their minimum.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwinQ {
+    /// First head.
+    pub q1: Mlp,
+    /// Second head.
+    pub q2: Mlp,
+}
+
+impl TwinQ {
+    /// Every parameter, q1 then q2.
+    pub fn params_mut(&mut self) -> Vec<&mut Param> {
+        let mut p = self.q1.params_mut();
+        p.extend(self.q2.params_mut());
+        p
+    }
+
+    /// Every parameter, q1 then q2.
+    pub fn params(&self) -> Vec<&Param> {
+        let mut p = self.q1.params();
+        p.extend(self.q2.params());
+        p
+    }
+
+    /// `(q1, q2)` as `[1, batch]` rows for the critic input `[a; s]`.
+    pub fn both(&self, input: &Mat) -> (Mat, Mat) {
+        (self.q1.forward(input), self.q2.forward(input))
+    }
+
+    /// `min(q1, q2)` per sample.
+    pub fn min(&self, input: &Mat) -> Mat {
+        let (a, b) = self.both(input);
+        a.zip_map(&b, f32::min)
+    }
+}
+
+/// Q, its target and V, with upstream's state_dict names (`q0.q1.0.weight`, `q0_target.*`,
+/// `vf.v.*`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct IqlCritic {
+    /// Online twin Q.
+    pub q: TwinQ,
+    /// Polyak-averaged target twin Q (SRPO's policy stage differentiates this one).
+    pub q_target: TwinQ,
+    /// State value.
+    pub v: Mlp,
+    /// Widths.
+    pub spec: CriticSpec,
+}
+
+impl IqlCritic {
+    /// PyTorch-initialised critic; the target starts as a copy of Q.
+    pub fn init(spec: CriticSpec, obs_dim: usize, act_dim: usize, rng: &mut Rng) -> Self {
+        let mlp = |rng: &mut Rng, input| {
+            Mlp::init(
+                &widths(&spec, input),
+                Activation::Relu,
+                Activation::Identity,
+                rng,
+            )
+        };
+        let q = TwinQ {
+            q1: mlp(rng, act_dim + obs_dim),
+            q2: mlp(rng, act_dim + obs_dim),
+        };
+        let v = mlp(rng, obs_dim);
+        IqlCritic {
+            q_target: q.clone(),
+            q,
+            v,
+            spec,
+        }
+    }
+
+    /// Polyak update `target ← rate·online + (1 − rate)·target`.
+    pub fn update_target(&mut self, rate: f32) {
+        for (t, o) in self.q_target.params_mut().into_iter().zip(self.q.params()) {
+            t.value
+                .zip_apply(&o.value, |t, o| *t = rate * o + (1.0 - rate) * *t);
+        }
+    }
+
+    /// Loads a validated critic component.
+    pub fn from_component(
+        c: &ComponentWeights<CriticSpec>,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Self, LoadError> {
+        let spec = *c.spec();
+        let t = c.tensors();
+        let load = |prefix: &str, input| {
+            Mlp::load(
+                t,
+                prefix,
+                &widths(&spec, input),
+                Activation::Relu,
+                Activation::Identity,
+            )
+        };
+        Ok(IqlCritic {
+            q: TwinQ {
+                q1: load("q0.q1.", act_dim + obs_dim)?,
+                q2: load("q0.q2.", act_dim + obs_dim)?,
+            },
+            q_target: TwinQ {
+                q1: load("q0_target.q1.", act_dim + obs_dim)?,
+                q2: load("q0_target.q2.", act_dim + obs_dim)?,
+            },
+            v: load("vf.v.", obs_dim)?,
+            spec,
+        })
+    }
+
+    /// The tensors under upstream names (without the `critic.` prefix).
+    pub fn to_tensors(&self) -> BTreeMap<String, Tensor> {
+        let mut out = BTreeMap::new();
+        self.q.q1.store(&mut out, "q0.q1.");
+        self.q.q2.store(&mut out, "q0.q2.");
+        self.q_target.q1.store(&mut out, "q0_target.q1.");
+        self.q_target.q2.store(&mut out, "q0_target.q2.");
+        self.v.store(&mut out, "vf.v.");
+        out
+    }
+}
+
+/// Widths of one critic network: input, `layers` × hidden, 1.
+fn widths(spec: &CriticSpec, input: usize) -> Vec<usize> {
+    let mut d = vec![input];
+    d.extend(std::iter::repeat_n(spec.hidden, spec.layers));
+    d.push(1);
+    d
+}
