@@ -12,6 +12,7 @@
 #![deny(missing_docs)]
 
 pub mod layers;
+pub mod mixture;
 pub mod nets;
 pub mod optim;
 pub mod rng;

@@ -19,7 +19,12 @@ pub fn read_pth(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, Tensor>, I
         path: path.to_path_buf(),
         reason,
     };
-    let mut zip = zip::ZipArchive::new(Cursor::new(bytes))
+    // archives start at byte 0; zip's offset detection can be misled by tensor bytes that
+    // look like a central-directory signature (it rejected the upstream behaviour checkpoint)
+    let config = zip::read::Config {
+        archive_offset: zip::read::ArchiveOffset::Known(0),
+    };
+    let mut zip = zip::ZipArchive::with_config(config, Cursor::new(bytes))
         .map_err(|e| container(format!("not a PyTorch zip archive: {e}")))?;
     let pkl_names: Vec<String> = zip
         .file_names()

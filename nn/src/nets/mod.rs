@@ -14,6 +14,20 @@ use std::collections::BTreeMap;
 use srpo_model_format::Tensor;
 
 use crate::layers::Linear;
+use crate::tensor::Mat;
+
+/// A diffusion noise predictor ε(x_t, t, s): the learned [`ScoreNet`] (in evaluation mode) or
+/// an analytic one ([`crate::mixture::GaussianMixture`]) for tests.
+pub trait NoisePredictor {
+    /// ε̂ `[A, B]` for noised actions `x_t [A, B]`, times `t [B]`, states `s [S, B]`.
+    fn predict_noise(&self, x_t: &Mat, t: &[f32], s: &Mat) -> Mat;
+}
+
+impl NoisePredictor for ScoreNet {
+    fn predict_noise(&self, x_t: &Mat, t: &[f32], s: &Mat) -> Mat {
+        self.forward(x_t, t, s)
+    }
+}
 
 /// Why a state_dict does not fit a network.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,229 @@
+//! Stage 3: SRPO policy extraction (§6), the core of the method.
+//!
+//! Per step, for states s: a = π_θ(s); t ~ U[0.02, 0.98); a_t = α_t a + σ_t z;
+//! ε̂ = ε_ψ(a_t, t, s) from the frozen behaviour model in evaluation mode (optionally ε̂ − z,
+//! the SDS baseline); g = ∇ₐ ½(Q̄1 + Q̄2)(a, s) from the frozen *target* twin Q (optionally
+//! RMS-normalised per sample, forced on for AntMaze upstream); the gradient reaching the
+//! policy's output is (w_t ε̂ − β g)/B, back-propagated through tanh and the MLP.
+
+use srpo_nn::nets::{IqlCritic, Mlp, NoisePredictor, ScoreNet};
+use srpo_nn::optim::{Adam, Cosine};
+use srpo_nn::rng::Rng;
+use srpo_nn::tensor::{Mat, vstack};
+use srpo_nn::vp::VpSchedule;
+
+use super::behavior::diffuse;
+
+/// The weight ω(t) of the score term (upstream `--WT`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Weighting {
+    /// ω = σ_t² (upstream default `VDS`).
+    Vds,
+    /// ω = 1 (`stable`).
+    Stable,
+    /// ω = α_t/σ_t (`score`).
+    Score,
+}
+
+impl Weighting {
+    /// ω for diffusion time t.
+    pub fn weight(self, alpha: f32, sigma: f32) -> f32 {
+        match self {
+            Weighting::Vds => sigma * sigma,
+            Weighting::Stable => 1.0,
+            Weighting::Score => alpha / sigma,
+        }
+    }
+}
+
+/// What the SRPO gradient depends on besides the networks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SrpoConfig {
+    /// Temperature β multiplying ∇ₐQ.
+    pub beta: f32,
+    /// ω(t).
+    pub weighting: Weighting,
+    /// Subtract z from ε̂ (the SDS baseline; off in upstream's default).
+    pub baseline: bool,
+    /// Normalise ∇ₐQ per sample by its RMS (upstream: AntMaze only).
+    pub rms_normalize: bool,
+}
+
+/// One step's loss and the quantities the parity tests compare.
+#[derive(Debug, Clone)]
+pub struct SrpoGrad {
+    /// mean_b [w_b ⟨ε̂_b, a_b⟩ − β ⟨g_b, a_b⟩].
+    pub loss: f32,
+    /// The actions `[A, B]` the gradient was taken at.
+    pub action: Mat,
+    /// ε̂ at the noised action (after the optional baseline).
+    pub eps: Mat,
+    /// ∇ₐQ (after the optional normalisation).
+    pub dq_da: Mat,
+    /// ω per sample.
+    pub w: Vec<f32>,
+    /// Per-sample action-space gradient w ε̂ − β g (not divided by B).
+    pub action_grad: Mat,
+    /// Mean Q over the batch (for logging).
+    pub q_mean: f32,
+}
+
+/// What SRPO needs from a critic: ∇ₐQ(s, a) and the mean Q, per sample.
+pub trait ActionCritic {
+    /// `(∇ₐQ [A, B], mean Q)` at actions `a [A, B]`, states `s [S, B]`.
+    fn dq_da(&self, a: &Mat, s: &Mat) -> (Mat, f32);
+}
+
+/// Upstream's choice: the mean of the *target* twin heads, ½(Q̄1 + Q̄2) (not the min).
+impl ActionCritic for IqlCritic {
+    fn dq_da(&self, a: &Mat, s: &Mat) -> (Mat, f32) {
+        let input = vstack(&[a, s]);
+        let b = s.ncols();
+        let half = Mat::from_element(1, b, 0.5);
+        let mut g = Mat::zeros(a.nrows(), b);
+        let mut q_sum = 0.0f64;
+        for q in [&self.q_target.q1, &self.q_target.q2] {
+            let tape = q.forward_tape(input.clone());
+            q_sum += tape.output.iter().map(|v| f64::from(*v)).sum::<f64>() * 0.5;
+            g += q.input_grad(&tape, &half).rows(0, a.nrows());
+        }
+        (g, (q_sum / b as f64) as f32)
+    }
+}
+
+/// ω(t) for each time under a weighting.
+pub fn weights(weighting: Weighting, t: &[f32]) -> Vec<f32> {
+    let vp = VpSchedule::default();
+    t.iter()
+        .map(|&t| {
+            let (al, si) = vp.alpha_sigma_f32(t);
+            weighting.weight(al, si)
+        })
+        .collect()
+}
+
+/// The SRPO action-space gradient w ε̂(α a + σ z, t, s) − β ∇ₐQ(s, a) at fixed actions, times
+/// `t`, noise `z` and weights `w` — the whole method, without the policy network (the §12 toy
+/// tests optimise a free point with it).
+#[allow(clippy::too_many_arguments)]
+pub fn action_grad(
+    a: &Mat,
+    s: &Mat,
+    t: &[f32],
+    z: &Mat,
+    w: &[f32],
+    behavior: &impl NoisePredictor,
+    critic: &impl ActionCritic,
+    cfg: &SrpoConfig,
+) -> SrpoGrad {
+    let vp = VpSchedule::default();
+    let b = s.ncols();
+    let a_t = diffuse(&vp, a, t, z);
+    let mut eps = behavior.predict_noise(&a_t, t, s);
+    if cfg.baseline {
+        eps -= z;
+    }
+    let (mut g, q_mean) = critic.dq_da(a, s);
+    if cfg.rms_normalize {
+        for mut col in g.column_iter_mut() {
+            // upstream divides without an epsilon (NaN for a zero gradient); ours adds 1e-12
+            let rms = (col.iter().map(|v| v * v).sum::<f32>() / col.len() as f32 + 1e-12).sqrt();
+            col /= rms;
+        }
+    }
+    let mut grad = Mat::zeros(a.nrows(), b);
+    let mut loss = 0.0f64;
+    for j in 0..b {
+        for i in 0..a.nrows() {
+            let v = w[j] * eps[(i, j)] - cfg.beta * g[(i, j)];
+            grad[(i, j)] = v;
+            loss += f64::from(v) * f64::from(a[(i, j)]);
+        }
+    }
+    SrpoGrad {
+        loss: (loss / b as f64) as f32,
+        action: a.clone(),
+        eps,
+        dq_da: g,
+        w: w.to_vec(),
+        action_grad: grad,
+        q_mean,
+    }
+}
+
+/// The SRPO surrogate loss for fixed `t` and `z` at the policy's actions; back-propagates
+/// (w ε̂ − β g)/B through the policy, accumulating its parameter gradients.
+pub fn srpo_grad(
+    policy: &mut Mlp,
+    behavior: &impl NoisePredictor,
+    critic: &impl ActionCritic,
+    s: &Mat,
+    t: &[f32],
+    z: &Mat,
+    cfg: &SrpoConfig,
+) -> SrpoGrad {
+    let tape = policy.forward_tape(s.clone());
+    let w = weights(cfg.weighting, t);
+    let out = action_grad(&tape.output, s, t, z, &w, behavior, critic, cfg);
+    policy.backward(&tape, &(&out.action_grad / s.ncols() as f32), false);
+    out
+}
+
+/// The policy being extracted, its optimiser and schedule.
+#[derive(Debug, Clone)]
+pub struct PolicyStage {
+    /// π_θ.
+    pub policy: Mlp,
+    /// Adam.
+    pub opt: Adam,
+    /// Cosine learning rate over the stage's steps.
+    pub schedule: Cosine,
+    /// β and the rest.
+    pub config: SrpoConfig,
+}
+
+impl PolicyStage {
+    /// A fresh PyTorch-initialised ReLU/tanh policy with `hidden` widths.
+    pub fn new(
+        obs_dim: usize,
+        hidden: &[usize],
+        act_dim: usize,
+        schedule: Cosine,
+        config: SrpoConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        let mut dims = vec![obs_dim];
+        dims.extend_from_slice(hidden);
+        dims.push(act_dim);
+        let policy = Mlp::init(
+            &dims,
+            srpo_model_format::Activation::Relu,
+            srpo_model_format::Activation::Tanh,
+            rng,
+        );
+        PolicyStage {
+            opt: Adam::new(&policy.params(), 0.0),
+            policy,
+            schedule,
+            config,
+        }
+    }
+
+    /// One Adam step on the states `s`; returns the gradient summary.
+    pub fn step(
+        &mut self,
+        s: &Mat,
+        behavior: &ScoreNet,
+        critic: &IqlCritic,
+        rng: &mut Rng,
+    ) -> SrpoGrad {
+        let b = s.ncols();
+        let t: Vec<f32> = (0..b).map(|_| rng.uniform() * 0.96 + 0.02).collect();
+        let mut z = Mat::zeros(self.policy.layers.last().map_or(0, |l| l.out_dim()), b);
+        rng.fill_normal(z.as_mut_slice());
+        let out = srpo_grad(&mut self.policy, behavior, critic, s, &t, &z, &self.config);
+        let lr = self.schedule.at(self.opt.step);
+        self.opt.step(self.policy.params_mut(), lr);
+        out
+    }
+}
