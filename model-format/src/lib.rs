@@ -29,4 +29,4 @@ pub use error::{FormatError, ParseError, WeightsError, WriteError};
 pub use read::{ModelFile, hex_sha256};
 pub use schema::{Activation, BehaviorSpec, CriticSpec, Limits, ModelInfo};
 pub use weights::{ComponentWeights, Linear, ObsNorm, PolicyWeights, Tensor};
-pub use write::{default_file_name, rfc3339_utc, write_atomic};
+pub use write::{default_file_name, rfc3339_utc, state_dict_to_bytes, write_atomic};

@@ -130,6 +130,24 @@ impl ModelFile {
     }
 }
 
+/// Serialises a plain state_dict (F32 tensors by name) with free-form metadata as a
+/// safetensors file with a canonical header: what PyTorch's `safetensors.torch.load_file`
+/// reads, and what the trainer's stage checkpoints are.
+pub fn state_dict_to_bytes(
+    tensors: &std::collections::BTreeMap<String, Tensor>,
+    meta: &std::collections::BTreeMap<String, String>,
+) -> Result<Vec<u8>, WriteError> {
+    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(name, t)| {
+            let bytes = t.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+            (name.clone(), t.shape.clone(), bytes)
+        })
+        .collect();
+    let meta: HashMap<String, String> = meta.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    canonical_header(serialize(&raw, meta)?)
+}
+
 fn join(widths: &[usize]) -> String {
     widths
         .iter()

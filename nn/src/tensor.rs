@@ -20,10 +20,12 @@ pub enum Op {
     T,
 }
 
-/// Below this many multiply-adds a product runs on the calling thread; above it the columns of
-/// the result are split across the rayon pool (each column is written by one thread in one
+/// Below this many multiply-adds (32M: the behaviour model's 1024-wide layers at batch ≥ 256)
+/// a product runs on the calling thread — smaller ones are parallelised a level up, by running
+/// independent networks at once; above it the columns of the result are split across the rayon
+/// pool (each column is written by one thread in one
 /// order, so results do not depend on the thread count).
-const PARALLEL_MACS: usize = 1 << 21;
+const PARALLEL_MACS: usize = 1 << 25;
 
 /// `c = alpha * op(a) * op(b) + beta * c`, through matrixmultiply's runtime-dispatched SIMD
 /// sgemm. Panics if the shapes do not chain (a programming error, never input-dependent).
@@ -37,6 +39,12 @@ pub fn gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut
         c.ncols()
     );
     if m == 0 || n == 0 {
+        return;
+    }
+    // a one-row or rank-one product (the scalar heads of Q and V) wastes most of a packed SIMD
+    // kernel's tile; plain loops over contiguous columns are several times faster there
+    if m == 1 || k == 1 {
+        thin_gemm(alpha, a, op_a, b, op_b, beta, c);
         return;
     }
     let (rsa, csa) = strides(a, op_a);
@@ -87,6 +95,34 @@ pub fn gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut
     }
 }
 
+/// `gemm` for m == 1 or k == 1 with explicit loops.
+fn thin_gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut Mat) {
+    let at = |i: usize, p: usize| if op_a == Op::N { a[(i, p)] } else { a[(p, i)] };
+    let (m, k) = dims(a, op_a);
+    let n = c.ncols();
+    let scale = |v: f32| if beta == 0.0 { 0.0 } else { beta * v };
+    if k == 1 {
+        let av: Vec<f32> = (0..m).map(|i| alpha * at(i, 0)).collect();
+        for j in 0..n {
+            let bj = if op_b == Op::N { b[(0, j)] } else { b[(j, 0)] };
+            for (cv, av) in c.column_mut(j).iter_mut().zip(&av) {
+                *cv = scale(*cv) + av * bj;
+            }
+        }
+        return;
+    }
+    // m == 1: one dot product per column of op(b)
+    let ar: Vec<f32> = (0..k).map(|p| at(0, p)).collect();
+    for j in 0..n {
+        let dot: f32 = if op_b == Op::N {
+            b.column(j).iter().zip(&ar).map(|(x, y)| x * y).sum()
+        } else {
+            (0..k).map(|p| b[(j, p)] * ar[p]).sum()
+        };
+        c[(0, j)] = scale(c[(0, j)]) + alpha * dot;
+    }
+}
+
 fn dims(x: &Mat, op: Op) -> (usize, usize) {
     match op {
         Op::N => (x.nrows(), x.ncols()),
@@ -98,16 +134,6 @@ fn strides(x: &Mat, op: Op) -> (usize, usize) {
     match op {
         Op::N => (1, x.nrows()),
         Op::T => (x.nrows(), 1),
-    }
-}
-
-/// Adds `bias[r]` to every element of row `r`.
-pub fn add_bias(y: &mut Mat, bias: &Mat) {
-    let b = bias.as_slice();
-    for col in y.column_iter_mut() {
-        for (v, b) in col.into_iter().zip(b) {
-            *v += b;
-        }
     }
 }
 
@@ -186,7 +212,14 @@ mod tests {
         let fill = |r: usize, c: usize, s: f32| {
             Mat::from_fn(r, c, |i, j| ((i * 7 + j * 3) as f32 * s).sin())
         };
-        for (m, k, n) in [(3, 5, 4), (130, 70, 300), (256, 64, 129)] {
+        for (m, k, n) in [
+            (3, 5, 4),
+            (130, 70, 300),
+            (256, 64, 129),
+            (1, 40, 33),
+            (37, 1, 20),
+            (1, 1, 5),
+        ] {
             for (oa, ob) in [
                 (Op::N, Op::N),
                 (Op::T, Op::N),

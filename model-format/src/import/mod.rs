@@ -13,7 +13,7 @@ mod state_dict;
 pub use pth::read_pth;
 pub use state_dict::{
     ImportOptions, behavior_from_state_dict, critic_from_state_dict, model_from_state_dict,
-    read_safetensors_state_dict,
+    read_safetensors_state_dict, read_safetensors_with_metadata,
 };
 
 use std::collections::BTreeMap;

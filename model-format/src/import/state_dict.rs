@@ -39,10 +39,28 @@ pub fn read_safetensors_state_dict(
     path: &Path,
     bytes: &[u8],
 ) -> Result<BTreeMap<String, Tensor>, ImportError> {
+    read_safetensors_with_metadata(path, bytes).map(|(t, _)| t)
+}
+
+/// Free-form string metadata of a safetensors file.
+pub type Metadata = BTreeMap<String, String>;
+
+/// Reads a plain safetensors state_dict and its free-form metadata. Only F32 tensors.
+pub fn read_safetensors_with_metadata(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<(BTreeMap<String, Tensor>, Metadata), ImportError> {
     let container = |reason: String| ImportError::Container {
         path: path.to_path_buf(),
         reason,
     };
+    let (_, header) = SafeTensors::read_metadata(bytes)
+        .map_err(|e| container(format!("not a safetensors or .pth file: {e}")))?;
+    let meta: BTreeMap<String, String> = header
+        .metadata()
+        .as_ref()
+        .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+        .unwrap_or_default();
     let st = SafeTensors::deserialize(bytes)
         .map_err(|e| container(format!("not a safetensors or .pth file: {e}")))?;
     let mut out = BTreeMap::new();
@@ -66,7 +84,7 @@ pub fn read_safetensors_state_dict(
             },
         );
     }
-    Ok(out)
+    Ok((out, meta))
 }
 
 /// Builds a model from a state_dict of SRPO's policy (`net.{0,2,..}.weight/bias`, optionally

@@ -2,7 +2,7 @@
 
 use super::Param;
 use crate::rng::Rng;
-use crate::tensor::{Mat, Op, add_bias, add_row_sums, from_row_major, gemm, to_row_major};
+use crate::tensor::{Mat, Op, add_row_sums, from_row_major, gemm, to_row_major};
 
 /// A fully connected layer with weight `[out, in]` and bias `[out, 1]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,9 +56,10 @@ impl Linear {
 
     /// `y = W x + b` for a `[in, batch]` input.
     pub fn forward(&self, x: &Mat) -> Mat {
-        let mut y = Mat::zeros(self.out_dim(), x.ncols());
-        gemm(1.0, &self.w.value, Op::N, x, Op::N, 0.0, &mut y);
-        add_bias(&mut y, &self.b.value);
+        // start from the broadcast bias and accumulate the product into it (one pass fewer)
+        let b = self.b.value.as_slice();
+        let mut y = Mat::from_fn(self.out_dim(), x.ncols(), |r, _| b[r]);
+        gemm(1.0, &self.w.value, Op::N, x, Op::N, 1.0, &mut y);
         y
     }
 

@@ -187,8 +187,12 @@ mod tests {
         let c8 = npy("<c8", "(1,)", &[0; 8]);
         assert!(parse_npy(&c8).unwrap_err().contains("not supported"));
         let mut fortran = npy("<f4", "(1,)", &[0; 4]);
-        let text = String::from_utf8_lossy(&fortran).replace("False", "True ");
-        fortran = text.into_bytes();
-        assert!(parse_npy(&fortran).unwrap_err().contains("Fortran"));
+        let at = fortran
+            .windows(5)
+            .position(|w| w == b"False")
+            .expect("header has False");
+        fortran[at..at + 5].copy_from_slice(b"True ");
+        let e = parse_npy(&fortran).unwrap_err();
+        assert!(e.contains("Fortran"), "{e}");
     }
 }

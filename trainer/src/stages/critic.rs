@@ -3,7 +3,7 @@
 //! the Polyak target.
 
 use srpo_model_format::CriticSpec;
-use srpo_nn::nets::IqlCritic;
+use srpo_nn::nets::{IqlCritic, Mlp};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
 use srpo_nn::tensor::{Mat, vstack};
@@ -46,19 +46,23 @@ pub struct IqlLosses {
 /// The V loss mean(|τ − 1[u < 0]| u²), u = min(target Q)(s, a) − V(s); accumulates V's
 /// gradients.
 pub fn v_loss(critic: &mut IqlCritic, s: &Mat, a: &Mat, tau: f32) -> f32 {
-    let input = vstack(&[a, s]);
-    let q = critic.q_target.min(&input);
-    let tape = critic.v.forward_tape(s.clone());
+    let q_bar = critic.q_target.min(&vstack(&[a, s]));
+    expectile_grad(&mut critic.v, s, &q_bar, tau)
+}
+
+/// Expectile regression of `v(s)` on `target`; accumulates `v`'s gradients, returns the loss.
+fn expectile_grad(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32) -> f32 {
+    let tape = v.forward_tape(s.clone());
     let b = s.ncols() as f32;
     let mut loss = 0.0f64;
     let grad = Mat::from_fn(1, s.ncols(), |_, j| {
-        let u = q[(0, j)] - tape.output[(0, j)];
+        let u = target[(0, j)] - tape.output[(0, j)];
         let w = if u < 0.0 { 1.0 - tau } else { tau };
         loss += f64::from(w * u * u);
         // d/dV of w u² is −2 w u
         -2.0 * w * u / b
     });
-    critic.v.backward(&tape, &grad, false);
+    v.backward(&tape, &grad, false);
     (loss / f64::from(b)) as f32
 }
 
@@ -72,20 +76,22 @@ pub fn q_targets(r: &Mat, d: &Mat, v_next: &Mat, discount: f32) -> Mat {
 /// The Q loss ½(MSE(q1(s,a), y) + MSE(q2(s,a), y)); accumulates both heads' gradients.
 pub fn q_loss(critic: &mut IqlCritic, s: &Mat, a: &Mat, y: &Mat) -> f32 {
     let input = vstack(&[a, s]);
-    let b = s.ncols() as f32;
-    let mut total = 0.0f64;
-    for q in [&mut critic.q.q1, &mut critic.q.q2] {
-        let tape = q.forward_tape(input.clone());
-        let diff = &tape.output - y;
-        total += diff
-            .iter()
-            .map(|v| f64::from(*v) * f64::from(*v))
-            .sum::<f64>()
-            / f64::from(b);
-        // d/dq of ½ · mean(diff²)
-        q.backward(&tape, &(diff / b), false);
-    }
-    (total / 2.0) as f32
+    (mse_grad(&mut critic.q.q1, &input, y) + mse_grad(&mut critic.q.q2, &input, y)) / 2.0
+}
+
+/// MSE(q(input), y); accumulates the gradient of half of it (each head's share of the Q loss).
+fn mse_grad(q: &mut Mlp, input: &Mat, y: &Mat) -> f32 {
+    let b = input.ncols() as f32;
+    let tape = q.forward_tape(input.clone());
+    let diff = &tape.output - y;
+    let mse = diff
+        .iter()
+        .map(|v| f64::from(*v) * f64::from(*v))
+        .sum::<f64>()
+        / f64::from(b);
+    // d/dq of ½ · mean(diff²)
+    q.backward(&tape, &(diff / b), false);
+    mse as f32
 }
 
 /// The critic being trained and its two optimisers.
@@ -123,19 +129,36 @@ impl CriticStage {
         }
     }
 
-    /// One IQL step (V, then Q, then target).
+    /// One IQL step, equal to upstream's sequence (V step, then Q step on targets from the V of
+    /// before the V step, then the target): the V and Q gradients depend only on the networks
+    /// as they were at the start of the step, so they are computed side by side.
     pub fn step(&mut self, batch: &Batch) -> IqlLosses {
         let c = self.config;
-        let v_next = self.critic.v.forward(&batch.s_next);
-        let v = v_loss(&mut self.critic, &batch.s, &batch.a, c.tau);
-        self.opt_v.step(self.critic.v.params_mut(), c.lr);
+        let input = vstack(&[&batch.a, &batch.s]);
+        let (v_next, q_bar) = rayon::join(
+            || self.critic.v.forward(&batch.s_next),
+            || self.critic.q_target.min(&input),
+        );
         let y = q_targets(&batch.r, &batch.d, &v_next, c.discount);
-        let q = q_loss(&mut self.critic, &batch.s, &batch.a, &y);
-        self.opt_q.step(self.critic.q.params_mut(), c.lr);
+        let IqlCritic { q, v, .. } = &mut self.critic;
+        let (v_loss, (l1, l2)) = rayon::join(
+            || expectile_grad(v, &batch.s, &q_bar, c.tau),
+            || {
+                rayon::join(
+                    || mse_grad(&mut q.q1, &input, &y),
+                    || mse_grad(&mut q.q2, &input, &y),
+                )
+            },
+        );
+        let (opt_v, opt_q) = (&mut self.opt_v, &mut self.opt_q);
+        rayon::join(
+            || opt_v.step(v.params_mut(), c.lr),
+            || opt_q.step(q.params_mut(), c.lr),
+        );
         self.critic.update_target(c.target_rate);
         IqlLosses {
-            v_loss: v,
-            q_loss: q,
+            v_loss,
+            q_loss: (l1 + l2) / 2.0,
         }
     }
 }

@@ -112,18 +112,19 @@ pub fn action_grad(
     t: &[f32],
     z: &Mat,
     w: &[f32],
-    behavior: &impl NoisePredictor,
-    critic: &impl ActionCritic,
+    behavior: &(impl NoisePredictor + Sync),
+    critic: &(impl ActionCritic + Sync),
     cfg: &SrpoConfig,
 ) -> SrpoGrad {
     let vp = VpSchedule::default();
     let b = s.ncols();
     let a_t = diffuse(&vp, a, t, z);
-    let mut eps = behavior.predict_noise(&a_t, t, s);
+    // the two frozen networks are independent: one core each
+    let (mut eps, (mut g, q_mean)) =
+        rayon::join(|| behavior.predict_noise(&a_t, t, s), || critic.dq_da(a, s));
     if cfg.baseline {
         eps -= z;
     }
-    let (mut g, q_mean) = critic.dq_da(a, s);
     if cfg.rms_normalize {
         for mut col in g.column_iter_mut() {
             // upstream divides without an epsilon (NaN for a zero gradient); ours adds 1e-12
@@ -155,8 +156,8 @@ pub fn action_grad(
 /// (w ε̂ − β g)/B through the policy, accumulating its parameter gradients.
 pub fn srpo_grad(
     policy: &mut Mlp,
-    behavior: &impl NoisePredictor,
-    critic: &impl ActionCritic,
+    behavior: &(impl NoisePredictor + Sync),
+    critic: &(impl ActionCritic + Sync),
     s: &Mat,
     t: &[f32],
     z: &Mat,

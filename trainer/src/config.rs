@@ -1,0 +1,226 @@
+//! Presets (how long and how big), upstream's per-task defaults (β, expectile, AntMaze
+//! switches), and the resolved configuration of a run.
+
+use srpo_model_format::{BehaviorSpec, CriticSpec};
+
+use crate::data::RewardScale;
+use crate::stages::policy::Weighting;
+
+/// Steps and batch size of one stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StagePlan {
+    /// Gradient steps.
+    pub steps: u64,
+    /// Batch size.
+    pub batch: usize,
+}
+
+/// A named bundle of stage lengths and network sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// Small networks, a few thousand steps: seconds to a minute, for tests and demos.
+    Tiny,
+    /// The paper's networks, step counts cut to fit a 2-core CPU in under an hour.
+    Small,
+    /// The official code's networks, batch sizes and step counts (2M / 1.5M / 1M).
+    Paper,
+}
+
+/// Everything a preset decides.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PresetValues {
+    /// Stage 1.
+    pub behavior: StagePlan,
+    /// Stage 2.
+    pub critic: StagePlan,
+    /// Stage 3.
+    pub policy: StagePlan,
+    /// Behaviour-model widths.
+    pub behavior_spec: BehaviorSpec,
+    /// Critic widths.
+    pub critic_spec: CriticSpec,
+    /// Policy hidden widths (locomotion; AntMaze doubles the depth as upstream).
+    pub policy_hidden: usize,
+    /// A model version is written every this many policy steps (and at the end).
+    pub save_every: u64,
+}
+
+impl Preset {
+    /// The values of the preset.
+    pub fn values(self) -> PresetValues {
+        match self {
+            Preset::Tiny => PresetValues {
+                behavior: StagePlan {
+                    steps: 3_000,
+                    batch: 256,
+                },
+                critic: StagePlan {
+                    steps: 3_000,
+                    batch: 256,
+                },
+                policy: StagePlan {
+                    steps: 2_000,
+                    batch: 256,
+                },
+                behavior_spec: BehaviorSpec {
+                    fourier: 16,
+                    cond: 64,
+                    hidden: 128,
+                    blocks: 2,
+                    ff: 256,
+                },
+                critic_spec: CriticSpec {
+                    hidden: 128,
+                    layers: 2,
+                },
+                policy_hidden: 128,
+                save_every: 500,
+            },
+            Preset::Small => PresetValues {
+                behavior: StagePlan {
+                    steps: 40_000,
+                    batch: 256,
+                },
+                critic: StagePlan {
+                    steps: 200_000,
+                    batch: 256,
+                },
+                policy: StagePlan {
+                    steps: 60_000,
+                    batch: 256,
+                },
+                behavior_spec: BehaviorSpec::default(),
+                critic_spec: CriticSpec::default(),
+                policy_hidden: 256,
+                save_every: 10_000,
+            },
+            Preset::Paper => PresetValues {
+                behavior: StagePlan {
+                    steps: 2_000_000,
+                    batch: 2048,
+                },
+                critic: StagePlan {
+                    steps: 1_500_000,
+                    batch: 256,
+                },
+                policy: StagePlan {
+                    steps: 1_000_000,
+                    batch: 256,
+                },
+                behavior_spec: BehaviorSpec::default(),
+                critic_spec: CriticSpec::default(),
+                policy_hidden: 256,
+                save_every: 20_000,
+            },
+        }
+    }
+}
+
+/// Upstream's β per D4RL task (`temperature_coefficients`); the `-v2` suffix is optional.
+const BETA_TABLE: &[(&str, f32)] = &[
+    ("halfcheetah-medium-expert", 0.01),
+    ("hopper-medium-expert", 0.01),
+    ("walker2d-medium-expert", 0.1),
+    ("halfcheetah-medium-replay", 0.2),
+    ("hopper-medium-replay", 0.2),
+    ("walker2d-medium-replay", 0.5),
+    ("halfcheetah-medium", 0.2),
+    ("hopper-medium", 0.05),
+    ("walker2d-medium", 0.05),
+    ("antmaze-umaze-diverse", 0.04),
+    ("antmaze-umaze", 0.02),
+    ("antmaze-medium-play", 0.08),
+    ("antmaze-medium-diverse", 0.05),
+    ("antmaze-large-play", 0.06),
+    ("antmaze-large-diverse", 0.05),
+];
+
+/// β when the task is not in upstream's table.
+pub const DEFAULT_BETA: f32 = 0.05;
+
+/// Upstream's β for a task name (exact match after removing a `-v<N>` suffix).
+pub fn beta_for_task(task: &str) -> Option<f32> {
+    let base = match task.rsplit_once("-v") {
+        Some((b, v)) if v.chars().all(|c| c.is_ascii_digit()) => b,
+        _ => task,
+    };
+    BETA_TABLE.iter().find(|(t, _)| *t == base).map(|(_, b)| *b)
+}
+
+/// Whether upstream treats the task as AntMaze (τ 0.9, 4 policy layers, RMS-normalised ∇Q,
+/// r − 1).
+pub fn is_antmaze(task: &str) -> bool {
+    task.contains("maze")
+}
+
+/// A fully resolved run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainConfig {
+    /// Task name (the dataset file stem unless given).
+    pub task: String,
+    /// Lengths and sizes.
+    pub preset: PresetValues,
+    /// Seed of every random draw.
+    pub seed: u64,
+    /// β.
+    pub beta: f32,
+    /// ω(t).
+    pub weighting: Weighting,
+    /// Subtract the noise from ε̂.
+    pub baseline: bool,
+    /// RMS-normalise ∇ₐQ per sample.
+    pub rms_normalize: bool,
+    /// IQL expectile.
+    pub expectile: f32,
+    /// Reward rescaling.
+    pub reward_scale: RewardScale,
+    /// Policy hidden layers.
+    pub policy_layers: usize,
+}
+
+impl TrainConfig {
+    /// Upstream's defaults for `task` under `preset`.
+    pub fn for_task(task: &str, preset: Preset, seed: u64) -> Self {
+        let maze = is_antmaze(task);
+        TrainConfig {
+            task: task.to_string(),
+            preset: preset.values(),
+            seed,
+            beta: beta_for_task(task).unwrap_or(DEFAULT_BETA),
+            weighting: Weighting::Vds,
+            baseline: false,
+            rms_normalize: maze,
+            expectile: if maze { 0.9 } else { 0.7 },
+            reward_scale: RewardScale::for_task(task),
+            policy_layers: if maze { 4 } else { 2 },
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upstream_task_defaults() {
+        assert_eq!(beta_for_task("halfcheetah-medium-v2"), Some(0.2));
+        assert_eq!(beta_for_task("halfcheetah-medium"), Some(0.2));
+        assert_eq!(beta_for_task("halfcheetah-medium-replay-v2"), Some(0.2));
+        assert_eq!(beta_for_task("hopper-medium-expert-v2"), Some(0.01));
+        assert_eq!(beta_for_task("antmaze-umaze-v2"), Some(0.02));
+        assert_eq!(beta_for_task("antmaze-umaze-diverse-v2"), Some(0.04));
+        assert_eq!(beta_for_task("pendulum-medium"), None);
+        let c = TrainConfig::for_task("antmaze-large-play-v2", Preset::Paper, 0);
+        assert!(c.rms_normalize && c.expectile == 0.9 && c.policy_layers == 4);
+        assert_eq!(c.reward_scale, RewardScale::Antmaze);
+        let c = TrainConfig::for_task("hopper-medium-v2", Preset::Paper, 0);
+        assert!(!c.rms_normalize && c.expectile == 0.7 && c.policy_layers == 2 && c.beta == 0.05);
+        assert_eq!(
+            c.preset.behavior,
+            StagePlan {
+                steps: 2_000_000,
+                batch: 2048
+            }
+        );
+    }
+}

@@ -1,0 +1,320 @@
+//! `srpo-train`: the offline SRPO pipeline (behaviour model → IQL critic → policy) on a D4RL
+//! dataset, writing versioned model files a running `srpo-server --models DIR` swaps in live.
+
+use std::path::PathBuf;
+
+/// Training allocates and frees megabyte-sized matrices every step; glibc returns them to the
+/// kernel and page-faults them back (a third of a behaviour step in perf); mimalloc reuses them.
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use srpo_nn::rng::Rng;
+use srpo_train::TrainError;
+use srpo_train::config::{Preset, TrainConfig, beta_for_task};
+use srpo_train::data::bandit::Bandit;
+use srpo_train::data::{Dataset, RewardScale};
+use srpo_train::run::{RunOptions, StageSel, train};
+use srpo_train::stages::policy::Weighting;
+
+/// Train an SRPO policy offline and write it as versioned model files.
+///
+/// Stages (SRPO_SPEC §4–§6): a diffusion behaviour model (ScoreNet, ε-MSE on the VP-SDE), an
+/// IQL critic (twin Q, V, expectile, Polyak target), then the deterministic policy extracted
+/// with the score-regularized gradient ω(t)·ε̂ − β·∇ₐQ. The defaults are the official code's
+/// (AdamW 3e-4 wd 0.01 / Adam 3e-4 / Adam 3e-4 with cosine decay; t ~ U[0.02, 0.98], ω = σ²,
+/// no ε baseline, target twin-Q mean; τ 0.7, or 0.9 and RMS-normalised ∇Q and 4 policy layers
+/// when the task name contains "maze"; β from upstream's per-task table). Presets only change
+/// step counts, batch sizes and (tiny) network widths; every flag below that changes the
+/// algorithm says so.
+///
+/// Output in --out DIR: model-vNNNNNNNN.safetensors (policy + behaviour model + critic), a new
+/// version every --save-every policy steps and at the end, numbered after the highest version
+/// already there; stages/{behavior,critic}.safetensors (finished stages, reused by later runs
+/// on the same data: a β sweep trains only the policy); stages/*.resume.safetensors (snapshots,
+/// also written on Ctrl-C; continue with --resume); train/*.csv and train/*.png (losses).
+#[derive(Debug, Parser)]
+#[command(name = "srpo-train", version, about, long_about)]
+struct Cli {
+    /// Dataset in D4RL layout: .npz with observations, actions, rewards, terminals, timeouts.
+    #[arg(long, required_unless_present = "bandit", conflicts_with = "bandit")]
+    dataset: Option<PathBuf>,
+    /// Generate a 2D bandit task instead of reading a dataset (SRPO's toy setting).
+    #[arg(long, value_enum)]
+    bandit: Option<Bandit>,
+    /// Samples drawn for --bandit.
+    #[arg(long, default_value_t = 50_000)]
+    bandit_samples: usize,
+    /// Output directory (created if missing; a server may be watching it).
+    #[arg(long)]
+    out: PathBuf,
+    /// Step counts and sizes: tiny (seconds, small networks), small (the paper's networks,
+    /// under an hour on 2 cores), paper (the official 2M / 1.5M / 1M steps).
+    #[arg(long, value_enum, default_value_t = Preset::Small)]
+    preset: Preset,
+    /// Which stages to run.
+    #[arg(long, value_enum, default_value_t = StageSel::All)]
+    stage: StageSel,
+    /// Seed of every random draw (same seed, same data, same threads count or not: same model).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Task name for upstream's defaults (β table, AntMaze switches, reward scaling); default:
+    /// the dataset's file stem.
+    #[arg(long)]
+    task: Option<String>,
+    /// Temperature β (changes the algorithm's default, which is upstream's per-task table,
+    /// 0.05 for tasks not in it).
+    #[arg(long)]
+    beta: Option<f32>,
+    /// ω(t) of the score term (upstream --WT; default vds = σ²).
+    #[arg(long, value_enum, default_value_t = Weighting::Vds)]
+    weighting: Weighting,
+    /// Subtract the noise from ε̂ (the SDS baseline; off upstream by default).
+    #[arg(long)]
+    baseline: bool,
+    /// RMS-normalise ∇ₐQ per sample: on|off (default: on for AntMaze only, as upstream).
+    #[arg(long)]
+    rms_normalize: Option<Switch>,
+    /// IQL expectile τ (default 0.7, 0.9 for AntMaze).
+    #[arg(long)]
+    expectile: Option<f32>,
+    /// Reward scaling (default: by task name, as upstream: antmaze r − 1, else locomotion
+    /// r·1000/(max − min episode return)).
+    #[arg(long, value_enum)]
+    reward_scale: Option<RewardScale>,
+    /// Divide dataset actions by this to fit the policy's tanh range (default: the largest
+    /// |action| if above 1, else 1); stored in the model as srpo.action_scale.
+    #[arg(long)]
+    action_scale: Option<f32>,
+    /// Steps of the behaviour stage (overrides the preset).
+    #[arg(long)]
+    behavior_steps: Option<u64>,
+    /// Batch of the behaviour stage (overrides the preset).
+    #[arg(long)]
+    behavior_batch: Option<usize>,
+    /// Steps of the critic stage (overrides the preset).
+    #[arg(long)]
+    critic_steps: Option<u64>,
+    /// Batch of the critic stage (overrides the preset).
+    #[arg(long)]
+    critic_batch: Option<usize>,
+    /// Steps of the policy stage (overrides the preset).
+    #[arg(long)]
+    policy_steps: Option<u64>,
+    /// Batch of the policy stage (overrides the preset).
+    #[arg(long)]
+    policy_batch: Option<usize>,
+    /// Write a model version every this many policy steps (and at the end).
+    #[arg(long)]
+    save_every: Option<u64>,
+    /// Use this behaviour checkpoint (upstream behavior_ckpt*.pth, or a safetensors export)
+    /// instead of training one.
+    #[arg(long)]
+    behavior_ckpt: Option<PathBuf>,
+    /// Use this critic checkpoint (upstream critic_ckpt*.pth, or a safetensors export) instead
+    /// of training one.
+    #[arg(long)]
+    critic_ckpt: Option<PathBuf>,
+    /// Continue unfinished stages from their snapshots in DIR/stages.
+    #[arg(long)]
+    resume: bool,
+    /// Train every selected stage again even if DIR/stages holds a finished one.
+    #[arg(long)]
+    retrain: bool,
+    /// Seconds between snapshots of a running stage.
+    #[arg(long, default_value_t = 60.0)]
+    snapshot_secs: f64,
+    /// Worker threads for the batched products (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// No progress bars (they are also off when stderr is not a terminal).
+    #[arg(long)]
+    no_progress: bool,
+    /// Print the run report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Switch {
+    On,
+    Off,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("srpo-train: {e:#}");
+            let interrupted = e
+                .downcast_ref::<TrainError>()
+                .is_some_and(|e| matches!(e, TrainError::Interrupted { .. }));
+            ExitCode::from(if interrupted { 130 } else { 1 })
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global()
+            .context("starting the worker threads")?;
+    }
+    let task = match (&cli.task, &cli.dataset, cli.bandit) {
+        (Some(t), _, _) => t.clone(),
+        (None, Some(p), _) => p
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("dataset")
+            .to_string(),
+        (None, None, Some(b)) => format!("bandit-{}", b.name()),
+        (None, None, None) => bail!("give --dataset FILE or --bandit NAME"),
+    };
+    let mut cfg = TrainConfig::for_task(&task, cli.preset, cli.seed);
+    let p = &mut cfg.preset;
+    for (dst, v) in [
+        (&mut p.behavior.steps, cli.behavior_steps),
+        (&mut p.critic.steps, cli.critic_steps),
+        (&mut p.policy.steps, cli.policy_steps),
+    ] {
+        if let Some(v) = v {
+            *dst = v;
+        }
+    }
+    for (dst, v) in [
+        (&mut p.behavior.batch, cli.behavior_batch),
+        (&mut p.critic.batch, cli.critic_batch),
+        (&mut p.policy.batch, cli.policy_batch),
+    ] {
+        if let Some(v) = v {
+            *dst = v.max(1);
+        }
+    }
+    if let Some(k) = cli.save_every {
+        p.save_every = k.max(1);
+    }
+    if let Some(b) = cli.beta {
+        if !(b.is_finite() && b >= 0.0) {
+            bail!("--beta must be a finite number ≥ 0, got {b}");
+        }
+        cfg.beta = b;
+    } else if beta_for_task(&task).is_none() {
+        eprintln!(
+            "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
+            cfg.beta
+        );
+    }
+    cfg.weighting = cli.weighting;
+    cfg.baseline = cli.baseline;
+    if let Some(s) = cli.rms_normalize {
+        cfg.rms_normalize = s == Switch::On;
+    }
+    if let Some(t) = cli.expectile {
+        if !(0.0..1.0).contains(&t) {
+            bail!("--expectile must be in [0, 1), got {t}");
+        }
+        cfg.expectile = t;
+    }
+    let data = match (&cli.dataset, cli.bandit) {
+        (Some(path), _) => {
+            let scale = cli.reward_scale.unwrap_or(cfg.reward_scale);
+            cfg.reward_scale = scale;
+            Dataset::load(path, scale, cli.action_scale)?
+        }
+        (None, Some(b)) => {
+            cfg.reward_scale = RewardScale::None;
+            b.dataset(cli.bandit_samples.max(2), &mut Rng::new(cli.seed))
+        }
+        (None, None) => bail!("give --dataset FILE or --bandit NAME"),
+    };
+    eprintln!(
+        "srpo-train: {} — {} transitions, obs {} act {}, reward scale {:?} (×{:.4}), action scale {}; β {}, τ {}, preset {:?}",
+        data.name,
+        data.len(),
+        data.obs_dim,
+        data.act_dim,
+        cfg.reward_scale,
+        data.reward_factor,
+        data.action_scale,
+        cfg.beta,
+        cfg.expectile,
+        cli.preset
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("\nsrpo-train: stopping after this step (snapshot is written; Ctrl-C again to quit now)");
+        })
+        .context("installing the Ctrl-C handler")?;
+    }
+    let opts = RunOptions {
+        out: cli.out.clone(),
+        stage: cli.stage,
+        resume: cli.resume,
+        retrain: cli.retrain,
+        behavior_ckpt: cli.behavior_ckpt.clone(),
+        critic_ckpt: cli.critic_ckpt.clone(),
+        progress: !cli.no_progress,
+        stop,
+        snapshot_secs: cli.snapshot_secs.max(1.0),
+    };
+    let report = train(&data, &cfg, &opts)?;
+    for s in &report.stages {
+        let losses: Vec<String> = s
+            .final_losses
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.5}"))
+            .collect();
+        if s.steps > 0 {
+            eprintln!(
+                "  {:<8} {} steps, {:.1} s, {:.1} steps/s; final {}",
+                s.stage,
+                s.steps,
+                s.seconds,
+                s.steps_per_sec(),
+                losses.join(", ")
+            );
+        } else {
+            eprintln!("  {:<8} {}", s.stage, s.source);
+        }
+    }
+    for (v, p) in &report.versions {
+        eprintln!("  version {v}: {}", p.display());
+    }
+    if cli.json {
+        let stages: Vec<serde_json::Value> = report
+            .stages
+            .iter()
+            .map(|s| {
+                serde_json::json!({
+                    "stage": s.stage,
+                    "source": s.source,
+                    "steps": s.steps,
+                    "seconds": s.seconds,
+                    "steps_per_sec": s.steps_per_sec(),
+                    "final_losses": s.final_losses.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
+                })
+            })
+            .collect();
+        let versions: Vec<serde_json::Value> = report
+            .versions
+            .iter()
+            .map(|(v, p)| serde_json::json!({"version": v, "path": p}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({"task": task, "stages": stages, "versions": versions})
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,752 @@
+//! A training run: the three stages in order, each reused when already finished, resumed from
+//! its snapshot when asked, snapshotted periodically and on Ctrl-C; the policy stage writes a
+//! model version into the output directory every K steps and at the end.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use srpo_model_format::import::{
+    behavior_from_state_dict, critic_from_state_dict, read_state_dict,
+};
+use srpo_model_format::{
+    ComponentWeights, ModelFile, ModelInfo, default_file_name, hex_sha256, rfc3339_utc,
+};
+use srpo_nn::nets::{IqlCritic, Mlp, ScoreNet};
+use srpo_nn::optim::Cosine;
+use srpo_nn::rng::Rng;
+
+use crate::TrainError;
+use crate::checkpoint::{StageFile, finished_path, resume_path};
+use crate::config::{StagePlan, TrainConfig};
+use crate::data::{Dataset, Sampler};
+use crate::report::StageLog;
+use crate::stages::Batch;
+use crate::stages::behavior::BehaviorStage;
+use crate::stages::critic::{CriticStage, IqlConfig};
+use crate::stages::policy::{PolicyStage, SrpoConfig};
+
+/// Which stages a run trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StageSel {
+    /// Behaviour model, critic, policy (finished stages in the output directory are reused).
+    All,
+    /// Only the behaviour model.
+    Behavior,
+    /// Only the critic.
+    Critic,
+    /// Only the policy (the behaviour model and critic must exist or be given).
+    Policy,
+}
+
+/// How a run behaves, beyond what it trains.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Output directory: model versions at the top, `stages/` and `train/` inside.
+    pub out: PathBuf,
+    /// Stages to run.
+    pub stage: StageSel,
+    /// Continue unfinished stages from their snapshots.
+    pub resume: bool,
+    /// Train stages again even when a finished one exists.
+    pub retrain: bool,
+    /// Use this behaviour checkpoint (upstream `.pth` or safetensors) instead of training.
+    pub behavior_ckpt: Option<PathBuf>,
+    /// Use this critic checkpoint instead of training.
+    pub critic_ckpt: Option<PathBuf>,
+    /// Draw progress bars (on a terminal).
+    pub progress: bool,
+    /// Set by Ctrl-C: snapshot and stop.
+    pub stop: Arc<AtomicBool>,
+    /// Seconds between snapshots of a running stage.
+    pub snapshot_secs: f64,
+}
+
+/// What one stage did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageReport {
+    /// `behavior`, `critic` or `policy`.
+    pub stage: &'static str,
+    /// Where the weights came from: `trained`, `reused <file>`, `loaded <file>`.
+    pub source: String,
+    /// Steps run in this invocation.
+    pub steps: u64,
+    /// Wall time of those steps.
+    pub seconds: f64,
+    /// The last logged mean of each loss.
+    pub final_losses: Vec<(&'static str, f64)>,
+}
+
+impl StageReport {
+    /// Steps per second in this invocation.
+    pub fn steps_per_sec(&self) -> f64 {
+        self.steps as f64 / self.seconds.max(1e-9)
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RunReport {
+    /// Per stage, in order.
+    pub stages: Vec<StageReport>,
+    /// Model versions written, in order.
+    pub versions: Vec<(u64, PathBuf)>,
+}
+
+/// Runs the selected stages on `data`.
+pub fn train(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+) -> Result<RunReport, TrainError> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| TrainError::io(&opts.out, e))?;
+    let fp = fingerprint(data);
+    let mut report = RunReport::default();
+    let need_behavior = matches!(
+        opts.stage,
+        StageSel::All | StageSel::Behavior | StageSel::Policy
+    );
+    let need_critic = matches!(
+        opts.stage,
+        StageSel::All | StageSel::Critic | StageSel::Policy
+    );
+    let behavior = if need_behavior {
+        let (net, r) = behavior_stage(data, cfg, opts, &fp)?;
+        report.stages.push(r);
+        Some(net)
+    } else {
+        None
+    };
+    let critic = if need_critic && opts.stage != StageSel::Behavior {
+        let (c, r) = critic_stage(data, cfg, opts, &fp)?;
+        report.stages.push(r);
+        Some(c)
+    } else {
+        None
+    };
+    if let (StageSel::All | StageSel::Policy, Some(b), Some(c)) = (opts.stage, &behavior, &critic) {
+        let (r, versions) = policy_stage(data, cfg, opts, &fp, b, c)?;
+        report.stages.push(r);
+        report.versions = versions;
+    }
+    Ok(report)
+}
+
+/// Identifies a dataset by content, so a stage is never reused on other data.
+pub fn fingerprint(data: &Dataset) -> String {
+    let mut bytes = Vec::with_capacity(4 * (data.obs.len() + data.act.len() + 2 * data.len()));
+    for v in data
+        .obs
+        .iter()
+        .chain(&data.act)
+        .chain(&data.rew)
+        .chain(&data.done)
+    {
+        bytes.extend(v.to_le_bytes());
+    }
+    hex_sha256(&bytes)
+}
+
+fn stage_rng(seed: u64, stage: u64) -> Rng {
+    Rng::new(seed ^ stage.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// The common metadata of a stage file.
+fn stage_meta(
+    stage: &str,
+    cfg: &TrainConfig,
+    plan: &StagePlan,
+    fp: &str,
+    step: u64,
+) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("srpo.stage".into(), stage.into()),
+        ("srpo.dataset_sha256".into(), fp.into()),
+        ("srpo.steps".into(), plan.steps.to_string()),
+        ("srpo.batch".into(), plan.batch.to_string()),
+        ("srpo.seed".into(), cfg.seed.to_string()),
+        ("srpo.step".into(), step.to_string()),
+        ("srpo.tool".into(), tool()),
+    ])
+}
+
+fn tool() -> String {
+    format!(
+        "srpo-train {} (git {})",
+        env!("CARGO_PKG_VERSION"),
+        env!("SRPO_GIT_REV")
+    )
+}
+
+/// Checks that a stage file was made from this dataset.
+fn check_dataset(file: &StageFile, path: &Path, fp: &str) -> Result<(), TrainError> {
+    let got = file.meta(path, "srpo.dataset_sha256")?;
+    if got != fp {
+        return Err(TrainError::Stage(format!(
+            "{} was trained on another dataset (sha256 {got}, this one is {fp}); use --retrain or another --out",
+            path.display()
+        )));
+    }
+    Ok(())
+}
+
+/// One stage's state as the step loop sees it.
+trait Runner {
+    /// Runs step `k` (0-based); returns the losses and the learning rate used.
+    fn step(&mut self, k: u64) -> Result<(Vec<f32>, f32), TrainError>;
+    /// Writes the resumable snapshot after `k` steps.
+    fn snapshot(&self, k: u64) -> Result<(), TrainError>;
+}
+
+/// The state every stage carries besides its networks.
+struct Stream<'a> {
+    data: &'a Dataset,
+    rng: Rng,
+    sampler: Sampler,
+    out: &'a Path,
+    meta: BTreeMap<String, String>,
+}
+
+impl Stream<'_> {
+    /// A snapshot file with the stream state and the common metadata at step `k`.
+    fn file(&self, k: u64) -> StageFile {
+        let mut f = StageFile {
+            tensors: BTreeMap::new(),
+            meta: self.meta.clone(),
+        };
+        f.meta.insert("srpo.step".into(), k.to_string());
+        f.put_stream(&self.rng, &self.sampler);
+        f
+    }
+
+    fn next_batch(&mut self) -> &[u32] {
+        self.sampler.next_batch(&mut self.rng)
+    }
+}
+
+/// The step loop shared by the stages: progress, CSV, snapshots, Ctrl-C, divergence.
+fn drive(
+    stage: &'static str,
+    columns: &'static [&'static str],
+    plan: &StagePlan,
+    start: u64,
+    opts: &RunOptions,
+    log_y: bool,
+    runner: &mut impl Runner,
+) -> Result<StageReport, TrainError> {
+    let train_dir = opts.out.join("train");
+    let mut log = StageLog::new(&train_dir, stage, columns, plan.steps, start, opts.progress)?;
+    let mut last_snapshot = Instant::now();
+    for k in start..plan.steps {
+        let (losses, lr) = runner.step(k)?;
+        if let Some((i, _)) = losses.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(TrainError::Diverged {
+                stage,
+                step: k + 1,
+                loss: columns[i],
+            });
+        }
+        log.record(k + 1, &losses, lr)?;
+        let stopping = opts.stop.load(Ordering::Relaxed);
+        if stopping || last_snapshot.elapsed().as_secs_f64() >= opts.snapshot_secs {
+            runner.snapshot(k + 1)?;
+            last_snapshot = Instant::now();
+        }
+        if stopping {
+            log.finish(&train_dir, log_y)?;
+            return Err(TrainError::Interrupted {
+                stage,
+                step: k + 1,
+                snapshot: resume_path(&opts.out, stage),
+            });
+        }
+    }
+    log.finish(&train_dir, log_y)?;
+    let steps = plan.steps.saturating_sub(start);
+    let seconds = log.elapsed();
+    let final_losses = log
+        .last()
+        .map(|v| columns.iter().copied().zip(v.iter().copied()).collect())
+        .unwrap_or_default();
+    log.println(&format!(
+        "{stage}: {steps} steps in {seconds:.1} s ({:.1} steps/s)",
+        log.steps_per_sec(plan.steps)
+    ));
+    Ok(StageReport {
+        stage,
+        source: "trained".into(),
+        steps,
+        seconds,
+        final_losses,
+    })
+}
+
+fn reused(stage: &'static str, how: &str, path: &Path) -> StageReport {
+    StageReport {
+        stage,
+        source: format!("{how} {}", path.display()),
+        steps: 0,
+        seconds: 0.0,
+        final_losses: Vec::new(),
+    }
+}
+
+/// A resumable snapshot and where it was read from.
+type Snapshot = (StageFile, PathBuf);
+
+/// Starts a stage's stream fresh, or from its snapshot with `--resume`; returns the stream,
+/// the first step and the snapshot (for the stage's own tensors).
+fn open_stream<'a>(
+    stage: &str,
+    data: &'a Dataset,
+    cfg: &TrainConfig,
+    plan: &StagePlan,
+    opts: &'a RunOptions,
+    fp: &str,
+    mut rng: Rng,
+) -> Result<(Stream<'a>, u64, Option<Snapshot>), TrainError> {
+    let sampler = Sampler::new(data.len(), plan.batch, &mut rng);
+    let mut stream = Stream {
+        data,
+        rng,
+        sampler,
+        out: &opts.out,
+        meta: stage_meta(stage, cfg, plan, fp, 0),
+    };
+    let path = resume_path(&opts.out, stage);
+    if !opts.resume || !path.exists() {
+        return Ok((stream, 0, None));
+    }
+    let file = StageFile::load(&path)?;
+    check_dataset(&file, &path, fp)?;
+    let (rng, sampler) = file.take_stream(&path, data.len())?;
+    stream.rng = rng;
+    if let Some(s) = sampler {
+        stream.sampler = s;
+    }
+    let start = file.meta_parse(&path, "srpo.step")?;
+    Ok((stream, start, Some((file, path))))
+}
+
+/// Writes the finished stage and removes its snapshot.
+fn finish_stage(
+    out: &Path,
+    stage: &str,
+    mut file: StageFile,
+    steps: u64,
+) -> Result<(), TrainError> {
+    file.meta.insert("srpo.step".into(), steps.to_string());
+    file.save(&finished_path(out, stage))?;
+    let _ = std::fs::remove_file(resume_path(out, stage));
+    Ok(())
+}
+
+fn stage_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Stage(format!("{}: {e}", path.display()))
+}
+
+fn load_behavior(
+    path: &Path,
+    tensors: BTreeMap<String, srpo_model_format::Tensor>,
+    dims: (usize, usize),
+) -> Result<ScoreNet, TrainError> {
+    let (c, s, a) =
+        behavior_from_state_dict(path, tensors).map_err(|e| TrainError::Stage(e.to_string()))?;
+    check_dims(path, (s, a), dims)?;
+    ScoreNet::from_component(&c, s, a).map_err(|e| stage_err(path, e))
+}
+
+fn load_critic(
+    path: &Path,
+    tensors: BTreeMap<String, srpo_model_format::Tensor>,
+    dims: (usize, usize),
+) -> Result<IqlCritic, TrainError> {
+    let (c, s, a) =
+        critic_from_state_dict(path, tensors).map_err(|e| TrainError::Stage(e.to_string()))?;
+    check_dims(path, (s, a), dims)?;
+    IqlCritic::from_component(&c, s, a).map_err(|e| stage_err(path, e))
+}
+
+/// A given checkpoint, or the finished stage in the output directory (unless `--retrain`).
+fn existing<T>(
+    stage: &'static str,
+    given: Option<&PathBuf>,
+    opts: &RunOptions,
+    fp: &str,
+    load: impl Fn(&Path, BTreeMap<String, srpo_model_format::Tensor>) -> Result<T, TrainError>,
+) -> Result<Option<(T, StageReport)>, TrainError> {
+    if let Some(path) = given {
+        let sd = read_state_dict(path).map_err(|e| TrainError::Stage(e.to_string()))?;
+        return Ok(Some((load(path, sd)?, reused(stage, "loaded", path))));
+    }
+    let finished = finished_path(&opts.out, stage);
+    if !finished.exists() || opts.retrain {
+        return Ok(None);
+    }
+    let file = StageFile::load(&finished)?;
+    check_dataset(&file, &finished, fp)?;
+    Ok(Some((
+        load(&finished, file.tensors)?,
+        reused(stage, "reused", &finished),
+    )))
+}
+
+/// Only the tensors of the stage's networks (a snapshot also holds optimiser and sampler).
+fn network_tensors(file: &StageFile) -> BTreeMap<String, srpo_model_format::Tensor> {
+    file.tensors
+        .iter()
+        .filter(|(k, _)| !k.starts_with("opt") && !k.starts_with("sampler."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect()
+}
+
+struct BehaviorRunner<'a> {
+    st: BehaviorStage,
+    stream: Stream<'a>,
+}
+
+impl BehaviorRunner<'_> {
+    fn weights(&self) -> StageFile {
+        StageFile {
+            tensors: prefixed(
+                srpo_model_format::schema::BEHAVIOR_PREFIX,
+                self.st.net.to_tensors(),
+            ),
+            meta: self.stream.meta.clone(),
+        }
+    }
+}
+
+impl Runner for BehaviorRunner<'_> {
+    fn step(&mut self, _k: u64) -> Result<(Vec<f32>, f32), TrainError> {
+        let batch = Batch::gather(self.stream.data, self.stream.next_batch());
+        Ok((vec![self.st.step(&batch, &mut self.stream.rng)], self.st.lr))
+    }
+
+    fn snapshot(&self, k: u64) -> Result<(), TrainError> {
+        let mut f = self.stream.file(k);
+        f.tensors.extend(self.weights().tensors);
+        f.put_adam("opt", &self.st.opt);
+        f.save(&resume_path(self.stream.out, "behavior"))
+    }
+}
+
+fn behavior_stage(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    fp: &str,
+) -> Result<(ScoreNet, StageReport), TrainError> {
+    const NAME: &str = "behavior";
+    let dims = (data.obs_dim, data.act_dim);
+    if let Some(found) = existing(NAME, opts.behavior_ckpt.as_ref(), opts, fp, |p, t| {
+        load_behavior(p, t, dims)
+    })? {
+        return Ok(found);
+    }
+    let plan = cfg.preset.behavior;
+    let mut rng = stage_rng(cfg.seed, 1);
+    let mut st = BehaviorStage::new(cfg.preset.behavior_spec, dims.0, dims.1, 3e-4, &mut rng);
+    let (stream, start, snap) = open_stream(NAME, data, cfg, &plan, opts, fp, rng)?;
+    if let Some((file, path)) = snap {
+        st = BehaviorStage::resume(load_behavior(&path, network_tensors(&file), dims)?, st.lr);
+        file.take_adam(&path, "opt", &mut st.opt)?;
+    }
+    let mut runner = BehaviorRunner { st, stream };
+    let report = drive(NAME, &["loss"], &plan, start, opts, true, &mut runner)?;
+    finish_stage(&opts.out, NAME, runner.weights(), plan.steps)?;
+    Ok((runner.st.net, report))
+}
+
+struct CriticRunner<'a> {
+    st: CriticStage,
+    stream: Stream<'a>,
+}
+
+impl CriticRunner<'_> {
+    fn weights(&self) -> StageFile {
+        let mut meta = self.stream.meta.clone();
+        meta.insert("srpo.expectile".into(), self.st.config.tau.to_string());
+        StageFile {
+            tensors: self.st.critic.to_tensors(),
+            meta,
+        }
+    }
+}
+
+impl Runner for CriticRunner<'_> {
+    fn step(&mut self, _k: u64) -> Result<(Vec<f32>, f32), TrainError> {
+        let batch = Batch::gather(self.stream.data, self.stream.next_batch());
+        let l = self.st.step(&batch);
+        Ok((vec![l.v_loss, l.q_loss], self.st.config.lr))
+    }
+
+    fn snapshot(&self, k: u64) -> Result<(), TrainError> {
+        let mut f = self.stream.file(k);
+        f.tensors.extend(self.weights().tensors);
+        f.put_adam("opt_q", &self.st.opt_q);
+        f.put_adam("opt_v", &self.st.opt_v);
+        f.save(&resume_path(self.stream.out, "critic"))
+    }
+}
+
+fn critic_stage(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    fp: &str,
+) -> Result<(IqlCritic, StageReport), TrainError> {
+    const NAME: &str = "critic";
+    let dims = (data.obs_dim, data.act_dim);
+    if let Some(found) = existing(NAME, opts.critic_ckpt.as_ref(), opts, fp, |p, t| {
+        load_critic(p, t, dims)
+    })? {
+        return Ok(found);
+    }
+    let plan = cfg.preset.critic;
+    let iql = IqlConfig {
+        tau: cfg.expectile,
+        ..IqlConfig::default()
+    };
+    let mut rng = stage_rng(cfg.seed, 2);
+    let mut st = CriticStage::new(cfg.preset.critic_spec, dims.0, dims.1, iql, &mut rng);
+    let (stream, start, snap) = open_stream(NAME, data, cfg, &plan, opts, fp, rng)?;
+    if let Some((file, path)) = snap {
+        st = CriticStage::resume(load_critic(&path, network_tensors(&file), dims)?, iql);
+        file.take_adam(&path, "opt_q", &mut st.opt_q)?;
+        file.take_adam(&path, "opt_v", &mut st.opt_v)?;
+    }
+    let mut runner = CriticRunner { st, stream };
+    let report = drive(
+        NAME,
+        &["v_loss", "q_loss"],
+        &plan,
+        start,
+        opts,
+        true,
+        &mut runner,
+    )?;
+    finish_stage(&opts.out, NAME, runner.weights(), plan.steps)?;
+    Ok((runner.st.critic, report))
+}
+
+/// Writes policy versions as complete model files (policy, behaviour model, critic).
+struct VersionWriter<'a> {
+    out: &'a Path,
+    data: &'a Dataset,
+    cfg: &'a TrainConfig,
+    behavior: ComponentWeights<srpo_model_format::BehaviorSpec>,
+    critic: ComponentWeights<srpo_model_format::CriticSpec>,
+    next: u64,
+    written: Vec<(u64, PathBuf)>,
+}
+
+impl VersionWriter<'_> {
+    fn write(&mut self, policy: &Mlp, step: u64) -> Result<(), TrainError> {
+        let (cfg, p) = (self.cfg, &self.cfg.preset);
+        let weights = policy
+            .to_policy_weights()
+            .map_err(|e| TrainError::Write(e.to_string()))?;
+        let provenance = format!(
+            "{}; task {}; seed {}; beta {}; weighting {:?}; baseline {}; behavior {}x{}; critic {}x{}; policy {}/{}x{}",
+            tool(),
+            cfg.task,
+            cfg.seed,
+            cfg.beta,
+            cfg.weighting,
+            cfg.baseline,
+            p.behavior.steps,
+            p.behavior.batch,
+            p.critic.steps,
+            p.critic.batch,
+            step,
+            p.policy.steps,
+            p.policy.batch
+        );
+        let info = ModelInfo {
+            model_version: self.next,
+            created_at: Some(rfc3339_utc(std::time::SystemTime::now())),
+            dataset: Some(self.data.name.clone()),
+            provenance: Some(provenance),
+            extra: BTreeMap::from([
+                (ACTION_SCALE_KEY.into(), self.data.action_scale.to_string()),
+                ("srpo.beta".into(), cfg.beta.to_string()),
+                ("srpo.policy_step".into(), step.to_string()),
+                ("srpo.seed".into(), cfg.seed.to_string()),
+                ("srpo.task".into(), cfg.task.clone()),
+            ]),
+        };
+        let mut model = ModelFile::new(info, weights);
+        model.behavior = Some(self.behavior.clone());
+        model.critic = Some(self.critic.clone());
+        let path = self.out.join(default_file_name(self.next));
+        model
+            .write_atomic(&path)
+            .map_err(|e| TrainError::Write(e.to_string()))?;
+        self.written.push((self.next, path));
+        self.next += 1;
+        Ok(())
+    }
+}
+
+/// Metadata key of the factor that maps the policy's (−1, 1) output to dataset actions.
+pub const ACTION_SCALE_KEY: &str = "srpo.action_scale";
+
+struct PolicyRunner<'a> {
+    st: PolicyStage,
+    stream: Stream<'a>,
+    behavior: &'a ScoreNet,
+    critic: &'a IqlCritic,
+    writer: VersionWriter<'a>,
+    save_every: u64,
+    total: u64,
+}
+
+impl Runner for PolicyRunner<'_> {
+    fn step(&mut self, k: u64) -> Result<(Vec<f32>, f32), TrainError> {
+        let states = Batch::gather_states(self.stream.data, self.stream.next_batch());
+        let lr = self.st.schedule.at(self.st.opt.step);
+        let out = self
+            .st
+            .step(&states, self.behavior, self.critic, &mut self.stream.rng);
+        if (k + 1).is_multiple_of(self.save_every) && k + 1 < self.total {
+            self.writer.write(&self.st.policy, k + 1)?;
+        }
+        Ok((vec![out.loss, out.q_mean], lr))
+    }
+
+    fn snapshot(&self, k: u64) -> Result<(), TrainError> {
+        let mut f = self.stream.file(k);
+        self.st.policy.store(&mut f.tensors, "net.");
+        f.put_adam("opt", &self.st.opt);
+        f.save(&resume_path(self.stream.out, "policy"))
+    }
+}
+
+fn policy_stage(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    fp: &str,
+    behavior: &ScoreNet,
+    critic: &IqlCritic,
+) -> Result<(StageReport, Vec<(u64, PathBuf)>), TrainError> {
+    const NAME: &str = "policy";
+    let (s, a) = (data.obs_dim, data.act_dim);
+    let plan = cfg.preset.policy;
+    let srpo = SrpoConfig {
+        beta: cfg.beta,
+        weighting: cfg.weighting,
+        baseline: cfg.baseline,
+        rms_normalize: cfg.rms_normalize,
+    };
+    let schedule = Cosine {
+        lr: 3e-4,
+        lr_min: 0.0,
+        t_max: plan.steps,
+    };
+    let hidden = vec![cfg.preset.policy_hidden; cfg.policy_layers];
+    let mut rng = stage_rng(cfg.seed, 3);
+    let mut st = PolicyStage::new(s, &hidden, a, schedule, srpo, &mut rng);
+    let (stream, start, snap) = open_stream(NAME, data, cfg, &plan, opts, fp, rng)?;
+    if let Some((file, path)) = snap {
+        let mut dims = vec![s];
+        dims.extend(&hidden);
+        dims.push(a);
+        st.policy = Mlp::load(
+            &file.tensors,
+            "net.",
+            &dims,
+            st.policy.activation,
+            st.policy.output_activation,
+        )
+        .map_err(|e| stage_err(&path, e))?;
+        file.take_adam(&path, "opt", &mut st.opt)?;
+    }
+    let writer = VersionWriter {
+        out: &opts.out,
+        data,
+        cfg,
+        behavior: ComponentWeights::new(
+            "behavior",
+            behavior.spec,
+            &behavior.spec.tensors(s, a),
+            behavior.to_tensors(),
+        )
+        .map_err(|e| TrainError::Write(e.to_string()))?,
+        critic: ComponentWeights::new(
+            "critic",
+            critic.spec,
+            &critic.spec.tensors(s, a),
+            critic.to_tensors(),
+        )
+        .map_err(|e| TrainError::Write(e.to_string()))?,
+        next: next_version(&opts.out)?,
+        written: Vec::new(),
+    };
+    let mut runner = PolicyRunner {
+        st,
+        stream,
+        behavior,
+        critic,
+        writer,
+        save_every: cfg.preset.save_every.max(1),
+        total: plan.steps,
+    };
+    let report = drive(
+        NAME,
+        &["loss", "q_mean"],
+        &plan,
+        start,
+        opts,
+        false,
+        &mut runner,
+    )?;
+    runner.writer.write(&runner.st.policy, plan.steps)?;
+    let _ = std::fs::remove_file(resume_path(&opts.out, NAME));
+    Ok((report, runner.writer.written))
+}
+
+fn prefixed(
+    prefix: &str,
+    t: BTreeMap<String, srpo_model_format::Tensor>,
+) -> BTreeMap<String, srpo_model_format::Tensor> {
+    t.into_iter()
+        .map(|(k, v)| (format!("{prefix}{k}"), v))
+        .collect()
+}
+
+fn check_dims(path: &Path, got: (usize, usize), want: (usize, usize)) -> Result<(), TrainError> {
+    if got != want {
+        return Err(TrainError::Stage(format!(
+            "{} has obs/act dims {}/{}, the dataset {}/{}",
+            path.display(),
+            got.0,
+            got.1,
+            want.0,
+            want.1
+        )));
+    }
+    Ok(())
+}
+
+/// One above the highest `model-vNNNNNNNN.safetensors` already in `dir` (1 if none).
+pub fn next_version(dir: &Path) -> Result<u64, TrainError> {
+    let mut top = 0u64;
+    for e in std::fs::read_dir(dir).map_err(|e| TrainError::io(dir, e))? {
+        let e = e.map_err(|e| TrainError::io(dir, e))?;
+        let name = e.file_name();
+        let v = name.to_str().and_then(|n| {
+            n.strip_prefix("model-v")?
+                .strip_suffix(".safetensors")?
+                .parse::<u64>()
+                .ok()
+        });
+        if let Some(v) = v {
+            top = top.max(v);
+        }
+    }
+    Ok(top + 1)
+}
