@@ -13,6 +13,8 @@ mod roundtrip;
 /// The server as a child process with real clients: correctness under load, bad input,
 /// killed clients and servers, shutdown.
 mod serving;
+/// The trainer end to end: toys, Pendulum, resume, upstream checkpoints, train while serving.
+mod training;
 /// The trainer's networks, losses and SRPO gradient against PyTorch's golden fixture; the
 /// upstream `.pth` checkpoints import.
 mod training_golden;

@@ -138,8 +138,16 @@ const BETA_TABLE: &[(&str, f32)] = &[
 /// β when the task is not in upstream's table.
 pub const DEFAULT_BETA: f32 = 0.05;
 
-/// Upstream's β for a task name (exact match after removing a `-v<N>` suffix).
+/// β of the generated 2D bandits (`bandit-*`; not upstream's): their rewards lie in [0, 1],
+/// so ∇ₐQ is small next to the score term and a larger β lets the policy pick the best mode.
+pub const BANDIT_BETA: f32 = 0.2;
+
+/// Upstream's β for a task name (exact match after removing a `-v<N>` suffix); the bandits'
+/// [`BANDIT_BETA`].
 pub fn beta_for_task(task: &str) -> Option<f32> {
+    if task.starts_with("bandit-") {
+        return Some(BANDIT_BETA);
+    }
     let base = match task.rsplit_once("-v") {
         Some((b, v)) if v.chars().all(|c| c.is_ascii_digit()) => b,
         _ => task,
@@ -210,6 +218,7 @@ mod tests {
         assert_eq!(beta_for_task("antmaze-umaze-v2"), Some(0.02));
         assert_eq!(beta_for_task("antmaze-umaze-diverse-v2"), Some(0.04));
         assert_eq!(beta_for_task("pendulum-medium"), None);
+        assert_eq!(beta_for_task("bandit-rings"), Some(BANDIT_BETA));
         let c = TrainConfig::for_task("antmaze-large-play-v2", Preset::Paper, 0);
         assert!(c.rms_normalize && c.expectile == 0.9 && c.policy_layers == 4);
         assert_eq!(c.reward_scale, RewardScale::Antmaze);

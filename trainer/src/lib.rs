@@ -13,6 +13,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod envs;
 pub mod report;
 pub mod run;
 pub mod stages;

@@ -67,7 +67,7 @@ struct Cli {
     #[arg(long)]
     task: Option<String>,
     /// Temperature β (changes the algorithm's default, which is upstream's per-task table,
-    /// 0.05 for tasks not in it).
+    /// 0.05 for tasks not in it, 0.2 for --bandit).
     #[arg(long)]
     beta: Option<f32>,
     /// ω(t) of the score term (upstream --WT; default vds = σ²).

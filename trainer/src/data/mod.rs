@@ -11,7 +11,7 @@ pub mod bandit;
 mod npz;
 mod sampler;
 
-pub use npz::{parse_npy, read_npz};
+pub use npz::{parse_npy, read_npz, write_npz};
 pub use sampler::Sampler;
 
 use std::collections::BTreeMap;

@@ -47,6 +47,50 @@ pub fn read_npz(path: &Path) -> Result<BTreeMap<String, Array>, DataError> {
     Ok(out)
 }
 
+/// Writes arrays as an uncompressed `.npz` of little-endian float32 `.npy` entries (what
+/// `np.load` reads; the generated datasets of the tests and examples).
+pub fn write_npz(path: &Path, arrays: &BTreeMap<String, Array>) -> Result<(), DataError> {
+    let io = |error: std::io::Error| DataError::Io {
+        path: path.to_path_buf(),
+        error,
+    };
+    let zerr = |e: zip::result::ZipError| DataError::Format {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    let file = std::fs::File::create(path).map_err(io)?;
+    let mut zip = zip::ZipWriter::new(std::io::BufWriter::new(file));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Stored)
+        .large_file(true);
+    for (name, a) in arrays {
+        zip.start_file(format!("{name}.npy"), opts).map_err(zerr)?;
+        let shape = match a.shape.as_slice() {
+            [n] => format!("({n},)"),
+            dims => format!(
+                "({})",
+                dims.iter()
+                    .map(usize::to_string)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        };
+        let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+        // the data starts on a 64-byte boundary, the header ends with a newline
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend((header.len() as u16).to_le_bytes());
+        bytes.extend(header.as_bytes());
+        bytes.extend(a.data.iter().flat_map(|v| v.to_le_bytes()));
+        std::io::Write::write_all(&mut zip, &bytes).map_err(io)?;
+    }
+    zip.finish().map_err(zerr)?;
+    Ok(())
+}
+
 /// Parses one `.npy` (format 1.0–3.0, little-endian or byte-sized dtypes, C order).
 pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
@@ -175,6 +219,37 @@ mod tests {
         assert_eq!(a.shape, vec![3, 2]);
         let a = parse_npy(&npy("|b1", "(3,)", &[1, 0, 1])).expect("bool");
         assert_eq!(a.data, vec![1.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn written_archives_read_back() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("d.npz");
+        let arrays = BTreeMap::from([
+            (
+                "a".to_string(),
+                Array {
+                    shape: vec![2, 3],
+                    data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+                },
+            ),
+            (
+                "b".to_string(),
+                Array {
+                    shape: vec![2],
+                    data: vec![-1.0, 0.5],
+                },
+            ),
+        ]);
+        write_npz(&path, &arrays).expect("writes");
+        assert_eq!(read_npz(&path).expect("reads"), arrays);
+        let e = read_npz(&dir.path().join("missing.npz"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.npz"), "{e}");
+        std::fs::write(&path, b"not a zip").expect("write");
+        let e = read_npz(&path).unwrap_err().to_string();
+        assert!(e.contains("not an .npz"), "{e}");
     }
 
     #[test]

@@ -1,0 +1,443 @@
+//! The trainer as a user runs it: the binary on generated data, its model versions served,
+//! interrupted and resumed, fed upstream checkpoints.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use srpo_client::WaitMode;
+use srpo_model_format::ModelFile;
+use srpo_model_format::import::read_state_dict;
+use srpo_nn::rng::Rng;
+use srpo_policy::Policy;
+use srpo_tests::hopper_dir;
+use srpo_tests::procs::{IoxEnv, Proc, cargo_bin, start_server};
+use srpo_train::data::bandit::Bandit;
+use srpo_train::data::{Array, write_npz};
+use srpo_train::envs::pendulum;
+use srpo_train::run::ACTION_SCALE_KEY;
+
+fn trainer() -> Command {
+    let mut c = Command::new(cargo_bin("srpo-train", "srpo-train"));
+    c.arg("--no-progress").arg("--json");
+    c
+}
+
+/// Runs the trainer to completion; returns its JSON report.
+fn train(args: &[&str], out: &Path) -> Value {
+    let o = trainer()
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap_or_else(|e| panic!("running srpo-train: {e}"));
+    assert!(
+        o.status.success(),
+        "srpo-train {args:?} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("report: {e}"))
+}
+
+fn last_version(report: &Value) -> PathBuf {
+    let v = report["versions"].as_array().expect("versions");
+    PathBuf::from(v.last().expect("a version")["path"].as_str().expect("path"))
+}
+
+/// The served action for `obs`, in dataset units.
+fn action(model: &ModelFile, obs: &[f32]) -> Vec<f32> {
+    let scale: f32 = model.info.extra[ACTION_SCALE_KEY].parse().expect("scale");
+    let p = Policy::new(&model.policy);
+    let mut a = vec![0.0; model.policy.act_dim()];
+    p.act(obs, &mut a).expect("act");
+    a.iter().map(|v| v * scale).collect()
+}
+
+#[test]
+fn bandit_policies_land_on_the_best_mode_inside_the_data() {
+    let out = tempfile::tempdir().expect("tempdir");
+    for (bandit, name) in [
+        (Bandit::EightGaussians, "8gaussians"),
+        (Bandit::Rings, "rings"),
+    ] {
+        let dir = out.path().join(name);
+        let report = train(
+            &[
+                "--bandit",
+                name,
+                "--preset",
+                "tiny",
+                "--bandit-samples",
+                "20000",
+            ],
+            &dir,
+        );
+        let model = ModelFile::read(last_version(&report)).expect("model reads");
+        let a = action(&model, &[0.0]);
+        let point = [a[0], a[1]];
+        let reward = bandit.nearest_mode_reward(point);
+        assert!(
+            reward >= 0.9,
+            "{name}: action {point:?} is nearest a mode paying {reward}"
+        );
+        if bandit == Bandit::Rings {
+            let r = point[0].hypot(point[1]);
+            assert!(
+                (r - 1.5).abs() < 0.375,
+                "rings: radius {r}, the best ring is r = 1.5"
+            );
+        }
+        // every stage trained and reported its speed
+        for s in report["stages"].as_array().expect("stages") {
+            assert_eq!(s["source"], "trained");
+            assert!(s["steps_per_sec"].as_f64().expect("speed") > 0.0);
+        }
+        for f in [
+            "behavior.csv",
+            "critic.csv",
+            "policy.csv",
+            "behavior.png",
+            "critic.png",
+            "policy.png",
+        ] {
+            assert!(dir.join("train").join(f).exists(), "{name}: train/{f}");
+        }
+    }
+}
+
+/// A medium-quality Pendulum dataset generated in Rust (half noisy expert, half random).
+fn pendulum_npz(dir: &Path, episodes: usize) -> (PathBuf, f32) {
+    let mut rng = Rng::new(11);
+    let (arrays, returns) = pendulum::dataset(episodes, &mut rng, pendulum::medium_action);
+    let path = dir.join("pendulum-medium.npz");
+    write_npz(&path, &arrays).expect("npz");
+    (path, returns.iter().sum::<f32>() / returns.len() as f32)
+}
+
+#[test]
+fn a_pendulum_policy_beats_its_behaviour_data() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (data, behaviour_return) = pendulum_npz(dir.path(), 150);
+    let report = train(
+        &[
+            "--dataset",
+            data.to_str().expect("utf-8"),
+            "--preset",
+            "tiny",
+        ],
+        &dir.path().join("out"),
+    );
+    let model = ModelFile::read(last_version(&report)).expect("model");
+    let policy = Policy::new(&model.policy);
+    let scale: f32 = model.info.extra[ACTION_SCALE_KEY].parse().expect("scale");
+    let (ret, _) = pendulum::evaluate(20, 1001, |o| {
+        let mut a = [0.0];
+        policy.act(&o, &mut a).expect("act");
+        a[0] * scale
+    });
+    assert!(
+        ret > behaviour_return + 50.0,
+        "policy return {ret} vs behaviour data {behaviour_return}"
+    );
+    assert_eq!(model.info.extra["srpo.task"], "pendulum-medium");
+    assert!(
+        model.behavior.is_some() && model.critic.is_some(),
+        "the file carries both components"
+    );
+    let prov = model.info.provenance.as_deref().unwrap_or_default();
+    assert!(
+        prov.contains("seed 0") && prov.contains("srpo-train"),
+        "{prov}"
+    );
+}
+
+/// Policy weights of a model file, by tensor, bit for bit.
+fn policy_bits(path: &Path) -> Vec<Vec<u32>> {
+    let m = ModelFile::read(path).expect("model");
+    m.policy
+        .layers()
+        .iter()
+        .map(|l| {
+            l.weight
+                .iter()
+                .chain(&l.bias)
+                .map(|v| v.to_bits())
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let args = [
+        "--bandit",
+        "8gaussians",
+        "--bandit-samples",
+        "5000",
+        "--preset",
+        "tiny",
+        "--policy-steps",
+        "6000",
+        "--save-every",
+        "1000",
+        "--snapshot-secs",
+        "1",
+    ];
+    let whole = train(&args, &dir.path().join("whole"));
+
+    let split = dir.path().join("split");
+    let log = dir.path().join("split.log");
+    let mut cmd = trainer();
+    cmd.args(args).arg("--out").arg(&split);
+    let mut p = Proc::spawn("srpo-train", cmd, &log);
+    // interrupt once the policy stage has written its first version
+    let first = split.join("model-v00000001.safetensors");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !first.exists() {
+        assert!(Instant::now() < deadline, "no version appeared");
+        assert!(
+            p.child.try_wait().expect("wait").is_none(),
+            "finished before the interrupt"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &p.child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(status.success());
+    let code = p.child.wait().expect("wait").code();
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert_eq!(code, Some(130), "Ctrl-C exits 130; log:\n{stderr}");
+    assert!(
+        stderr.contains("--resume"),
+        "tells how to continue:\n{stderr}"
+    );
+    assert!(
+        split.join("stages/policy.resume.safetensors").exists(),
+        "snapshot written"
+    );
+
+    let resumed = train(&[&args[..], &["--resume"]].concat(), &split);
+    let stages = resumed["stages"].as_array().expect("stages");
+    assert!(
+        stages[0]["source"]
+            .as_str()
+            .expect("source")
+            .starts_with("reused"),
+        "{resumed}"
+    );
+    assert!(
+        stages[1]["source"]
+            .as_str()
+            .expect("source")
+            .starts_with("reused")
+    );
+    assert!(
+        stages[2]["steps"].as_u64().expect("steps") < 6000,
+        "continued, not restarted"
+    );
+    assert_eq!(
+        policy_bits(&last_version(&whole)),
+        policy_bits(&last_version(&resumed)),
+        "resumed run equals the uninterrupted one bit for bit"
+    );
+    assert!(
+        !split.join("stages/policy.resume.safetensors").exists(),
+        "snapshot removed when done"
+    );
+}
+
+#[test]
+fn upstream_checkpoints_train_only_the_policy() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // hopper dims (11/3) to match the upstream fixtures; random transitions
+    let mut rng = Rng::new(5);
+    let n = 2000;
+    let mut col =
+        |len: usize, scale: f32| (0..len).map(|_| rng.normal() * scale).collect::<Vec<f32>>();
+    let arrays = BTreeMap::from([
+        (
+            "observations".to_string(),
+            Array {
+                shape: vec![n, 11],
+                data: col(n * 11, 1.0),
+            },
+        ),
+        (
+            "actions".to_string(),
+            Array {
+                shape: vec![n, 3],
+                data: col(n * 3, 0.3),
+            },
+        ),
+        (
+            "rewards".to_string(),
+            Array {
+                shape: vec![n],
+                data: col(n, 1.0),
+            },
+        ),
+        (
+            "terminals".to_string(),
+            Array {
+                shape: vec![n],
+                data: (0..n).map(|i| f32::from(i % 100 == 99)).collect(),
+            },
+        ),
+        (
+            "timeouts".to_string(),
+            Array {
+                shape: vec![n],
+                data: vec![0.0; n],
+            },
+        ),
+    ]);
+    let data = dir.path().join("hopper-medium-v2.npz");
+    write_npz(&data, &arrays).expect("npz");
+    let behavior = hopper_dir().join("behavior_hopper_seed0.pth");
+    let critic = hopper_dir().join("critic_hopper_seed0.pth");
+    let out = dir.path().join("out");
+    let report = train(
+        &[
+            "--dataset",
+            data.to_str().expect("utf-8"),
+            "--behavior-ckpt",
+            behavior.to_str().expect("utf-8"),
+            "--critic-ckpt",
+            critic.to_str().expect("utf-8"),
+            "--preset",
+            "tiny",
+            "--policy-steps",
+            "300",
+        ],
+        &out,
+    );
+    let stages = report["stages"].as_array().expect("stages");
+    assert!(
+        stages[0]["source"]
+            .as_str()
+            .expect("s")
+            .starts_with("loaded")
+    );
+    assert!(
+        stages[1]["source"]
+            .as_str()
+            .expect("s")
+            .starts_with("loaded")
+    );
+    assert_eq!(stages[2]["steps"], 300);
+    // the model file carries the upstream behaviour model and critic unchanged
+    let model = ModelFile::read(last_version(&report)).expect("model");
+    assert_eq!(
+        model.info.extra["srpo.beta"], "0.05",
+        "hopper-medium-v2's β from the table"
+    );
+    let upstream = read_state_dict(&behavior).expect("pth");
+    let got = model.behavior.expect("behaviour component");
+    for (name, t) in &upstream {
+        let short = name.strip_prefix("diffusion_behavior.").unwrap_or(name);
+        assert_eq!(got.get(short).map(|g| &g.data), Some(&t.data), "{name}");
+    }
+    // a checkpoint with other dims is refused, naming the file
+    let bad = trainer()
+        .args(["--bandit", "rings", "--preset", "tiny", "--behavior-ckpt"])
+        .arg(&behavior)
+        .arg("--out")
+        .arg(dir.path().join("bad"))
+        .stdout(Stdio::null())
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("behavior_hopper_seed0.pth") && err.contains("11/3"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_running_server_swaps_in_each_version_the_trainer_writes() {
+    let env = IoxEnv::new("train");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("models");
+    let mut cmd = trainer();
+    cmd.args([
+        "--bandit",
+        "rings",
+        "--bandit-samples",
+        "5000",
+        "--preset",
+        "tiny",
+        "--policy-steps",
+        "8000",
+        "--save-every",
+        "500",
+    ])
+    .arg("--out")
+    .arg(&out);
+    let trainer = Proc::spawn("srpo-train", cmd, &dir.path().join("train.log"));
+    let first = out.join("model-v00000001.safetensors");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !first.exists() {
+        assert!(Instant::now() < deadline, "no first version");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _server = start_server(&env, &out, "train", "block", &dir.path().join("server.log"));
+    let mut client =
+        srpo_client::PolicyClient::connect("train", &env.client_options(WaitMode::Block))
+            .expect("connect");
+    let mut seen = Vec::new();
+    let (ok, stdout) = {
+        // follow the versions while the trainer runs
+        let mut trainer = trainer;
+        let mut done = None;
+        while done.is_none() {
+            let answer = client.act(&[0.0]).expect("act");
+            let (action, version) = (answer.values, answer.model_version);
+            if seen.last() != Some(&version) {
+                // the answer is that version's forward pass, bit for bit
+                let m = ModelFile::read(out.join(srpo_model_format::default_file_name(version)))
+                    .expect("served version on disk");
+                let mut want = vec![0.0; 2];
+                Policy::new(&m.policy).act(&[0.0], &mut want).expect("act");
+                assert_eq!(action, want, "version {version}");
+                seen.push(version);
+            }
+            done = trainer.child.try_wait().expect("wait");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        (done.is_some_and(|s| s.success()), trainer)
+    };
+    assert!(
+        ok,
+        "trainer failed: {}",
+        std::fs::read_to_string(dir.path().join("train.log")).unwrap_or_default()
+    );
+    drop(stdout);
+    let versions = std::fs::read_dir(&out)
+        .expect("dir")
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.file_name().to_string_lossy().starts_with("model-v"))
+        })
+        .count() as u64;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while client.status().map(|s| s.model_version).unwrap_or(0) != versions {
+        assert!(
+            Instant::now() < deadline,
+            "the last version ({versions}) is served"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        seen.len() >= 3,
+        "the server swapped in versions while training: {seen:?}"
+    );
+    assert!(
+        seen.windows(2).all(|w| w[0] < w[1]),
+        "versions only increase: {seen:?}"
+    );
+}
