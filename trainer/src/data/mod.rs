@@ -8,9 +8,11 @@
 //! episode. Rewards are then scaled as upstream's `iql_locomotion` / `iql_antmaze`.
 
 pub mod bandit;
+mod hdf5;
 mod npz;
 mod sampler;
 
+pub use hdf5::read_hdf5;
 pub use npz::{parse_npy, read_npz, write_npz};
 pub use sampler::Sampler;
 
@@ -124,7 +126,7 @@ impl Dataset {
         self.rew.is_empty()
     }
 
-    /// Loads a `.npz` (or `.hdf5`/`.h5`) file in D4RL layout and applies §7.
+    /// Loads a `.npz` or `.hdf5`/`.h5` file in D4RL layout and applies §7.
     pub fn load(
         path: &Path,
         scale: RewardScale,
@@ -298,9 +300,10 @@ pub fn return_range(rew: &[f32], done: &[f32], max_len: usize) -> Option<(f64, f
 pub fn read_arrays(path: &Path) -> Result<BTreeMap<String, Array>, DataError> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("npz") => read_npz(path),
+        Some("hdf5" | "h5") => read_hdf5(path),
         _ => Err(DataError::Format {
             path: path.to_path_buf(),
-            reason: "unknown dataset type; expected a .npz file in D4RL layout".into(),
+            reason: "unknown dataset type; expected a .npz or .hdf5/.h5 file in D4RL layout".into(),
         }),
     }
 }
