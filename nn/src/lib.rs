@@ -10,6 +10,8 @@
 //! - [`vp`]: the VP-SDE schedule;
 //! - [`rng`]: the seedable, checkpointable random generator.
 #![deny(missing_docs)]
+// only `tensor::gemm` calls into matrixmultiply's SIMD kernel
+#![deny(unsafe_code)]
 
 pub mod layers;
 pub mod mixture;

@@ -29,6 +29,7 @@ const PARALLEL_MACS: usize = 1 << 25;
 
 /// `c = alpha * op(a) * op(b) + beta * c`, through matrixmultiply's runtime-dispatched SIMD
 /// sgemm. Panics if the shapes do not chain (a programming error, never input-dependent).
+#[allow(unsafe_code)]
 pub fn gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut Mat) {
     let (m, k) = dims(a, op_a);
     let (kb, n) = dims(b, op_b);

@@ -8,6 +8,7 @@
 //! - [`config`]: presets and upstream's per-task defaults;
 //! - [`run`]: the pipeline, snapshots, reuse of finished stages, model versions;
 //! - [`checkpoint`], [`report`]: stage files; progress bars, CSV and PNG loss curves.
+#![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
 pub mod checkpoint;

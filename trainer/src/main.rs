@@ -1,5 +1,6 @@
 //! `srpo-train`: the offline SRPO pipeline (behaviour model → IQL critic → policy) on a D4RL
 //! dataset, writing versioned model files a running `srpo-server --models DIR` swaps in live.
+#![forbid(unsafe_code)]
 
 use std::path::PathBuf;
 

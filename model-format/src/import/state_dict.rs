@@ -221,10 +221,7 @@ pub fn behavior_from_state_dict(
         path: path.to_path_buf(),
         reason,
     };
-    let t: BTreeMap<String, Tensor> = tensors
-        .into_iter()
-        .map(|(k, v)| (k.strip_prefix(BEHAVIOR_PREFIX).unwrap_or(&k).to_string(), v))
-        .collect();
+    let t = strip_prefix(BEHAVIOR_PREFIX, tensors);
     let spec = infer_behavior(&t).map_err(layout)?;
     let act = dim(&t, "main.out_fc.weight", 0).map_err(layout)?;
     let obs = dim(&t, "main.fc.weight", 1)
@@ -232,13 +229,8 @@ pub fn behavior_from_state_dict(
         .checked_sub(act + spec.cond)
         .filter(|s| *s > 0)
         .ok_or_else(|| layout("`main.fc.weight` is narrower than [x_t, s, t_emb]".into()))?;
-    let c =
-        ComponentWeights::new("behavior", spec, &spec.tensors(obs, act), t).map_err(|error| {
-            ImportError::Weights {
-                path: path.to_path_buf(),
-                error,
-            }
-        })?;
+    let c = ComponentWeights::new("behavior", spec, &spec.tensors(obs, act), t)
+        .map_err(|error| weights_error(path, error))?;
     Ok((c, obs, act))
 }
 
@@ -253,10 +245,7 @@ pub fn critic_from_state_dict(
         path: path.to_path_buf(),
         reason,
     };
-    let t: BTreeMap<String, Tensor> = tensors
-        .into_iter()
-        .map(|(k, v)| (k.strip_prefix(CRITIC_PREFIX).unwrap_or(&k).to_string(), v))
-        .collect();
+    let t = strip_prefix(CRITIC_PREFIX, tensors);
     let spec = infer_critic(&t).map_err(layout)?;
     let obs = dim(&t, "vf.v.0.weight", 1).map_err(layout)?;
     let act = dim(&t, "q0.q1.0.weight", 1)
@@ -264,13 +253,24 @@ pub fn critic_from_state_dict(
         .checked_sub(obs)
         .filter(|a| *a > 0)
         .ok_or_else(|| layout("`q0.q1.0.weight` is narrower than [a, s]".into()))?;
-    let c = ComponentWeights::new("critic", spec, &spec.tensors(obs, act), t).map_err(|error| {
-        ImportError::Weights {
-            path: path.to_path_buf(),
-            error,
-        }
-    })?;
+    let c = ComponentWeights::new("critic", spec, &spec.tensors(obs, act), t)
+        .map_err(|error| weights_error(path, error))?;
     Ok((c, obs, act))
+}
+
+/// The tensors with `prefix` removed from the names that carry it.
+fn strip_prefix(prefix: &str, tensors: BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
+    tensors
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix(prefix).unwrap_or(&k).to_string(), v))
+        .collect()
+}
+
+fn weights_error(path: &Path, error: crate::error::WeightsError) -> ImportError {
+    ImportError::Weights {
+        path: path.to_path_buf(),
+        error,
+    }
 }
 
 fn dim(t: &BTreeMap<String, Tensor>, name: &str, axis: usize) -> Result<usize, String> {

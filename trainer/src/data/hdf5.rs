@@ -11,7 +11,14 @@ use super::{Array, DataError};
 
 /// The keys a D4RL-layout file must or may hold; other datasets (`infos/*`, `metadata/*`) are
 /// not read.
-const KEYS: &[&str] = &["observations", "actions", "rewards", "terminals", "timeouts", "next_observations"];
+const KEYS: &[&str] = &[
+    "observations",
+    "actions",
+    "rewards",
+    "terminals",
+    "timeouts",
+    "next_observations",
+];
 
 /// Reads the D4RL keys present at the root of an HDF5 file.
 pub fn read_hdf5(path: &Path) -> Result<BTreeMap<String, Array>, DataError> {
@@ -26,7 +33,9 @@ pub fn read_hdf5(path: &Path) -> Result<BTreeMap<String, Array>, DataError> {
         });
     }
     let file = Hdf5File::open(path).map_err(|e| err(format!("not a readable HDF5 file: {e}")))?;
-    let root = file.root_group().map_err(|e| err(format!("root group: {e}")))?;
+    let root = file
+        .root_group()
+        .map_err(|e| err(format!("root group: {e}")))?;
     let mut out = BTreeMap::new();
     for key in KEYS {
         let Ok(ds) = root.dataset(key) else {
@@ -38,10 +47,15 @@ pub fn read_hdf5(path: &Path) -> Result<BTreeMap<String, Array>, DataError> {
             reason,
         };
         let shape: Vec<usize> = ds.shape().iter().map(|&d| d as usize).collect();
-        let bytes = ds.read_native_bytes().map_err(|e| key_err(format!("cannot be read: {e}")))?;
+        let bytes = ds
+            .read_native_bytes()
+            .map_err(|e| key_err(format!("cannot be read: {e}")))?;
         let data = to_f32(ds.dtype(), &bytes).map_err(key_err)?;
         if data.len() != shape.iter().product::<usize>() {
-            return Err(key_err(format!("holds {} values for shape {shape:?}", data.len())));
+            return Err(key_err(format!(
+                "holds {} values for shape {shape:?}",
+                data.len()
+            )));
         }
         out.insert((*key).to_string(), Array { shape, data });
     }
@@ -82,7 +96,9 @@ fn to_f32(dtype: &Datatype, bytes: &[u8]) -> Result<Vec<f32>, String> {
         }
         // h5py stores numpy booleans as an enum over int8
         Datatype::Enum { base, .. } => to_f32(base, bytes),
-        other => Err(format!("has datatype {other:?}; expected floats, integers or booleans")),
+        other => Err(format!(
+            "has datatype {other:?}; expected floats, integers or booleans"
+        )),
     }
 }
 
@@ -92,7 +108,9 @@ mod tests {
     use hdf5_reader::ByteOrder;
 
     fn testdata(name: &str) -> std::path::PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../testdata").join(name)
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../testdata")
+            .join(name)
     }
 
     /// `testdata/d4rl-layout.hdf5` was written by h5py (gzip, chunked, numpy bools, an
@@ -105,8 +123,13 @@ mod tests {
             assert_eq!(h.get(k), Some(v), "{k}");
         }
         assert_eq!(h["terminals"].data.iter().filter(|v| **v == 1.0).count(), 1);
-        let e = read_hdf5(&testdata("d4rl-layout.npz")).unwrap_err().to_string();
-        assert!(e.contains("d4rl-layout.npz") && e.contains("not a readable HDF5"), "{e}");
+        let e = read_hdf5(&testdata("d4rl-layout.npz"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("d4rl-layout.npz") && e.contains("not a readable HDF5"),
+            "{e}"
+        );
     }
 
     #[test]

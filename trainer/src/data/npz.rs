@@ -75,20 +75,27 @@ pub fn write_npz(path: &Path, arrays: &BTreeMap<String, Array>) -> Result<(), Da
                     .join(", ")
             ),
         };
-        let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
-        // the data starts on a 64-byte boundary, the header ends with a newline
-        while (10 + header.len() + 1) % 64 != 0 {
-            header.push(' ');
-        }
-        header.push('\n');
-        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
-        bytes.extend((header.len() as u16).to_le_bytes());
-        bytes.extend(header.as_bytes());
-        bytes.extend(a.data.iter().flat_map(|v| v.to_le_bytes()));
+        let data: Vec<u8> = a.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let bytes = npy_bytes("<f4", &shape, &data);
         std::io::Write::write_all(&mut zip, &bytes).map_err(io)?;
     }
     zip.finish().map_err(zerr)?;
     Ok(())
+}
+
+/// A version 1.0 `.npy` file: magic, header dict padded so the data starts on a 64-byte
+/// boundary, then `data` as is.
+fn npy_bytes(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend((header.len() as u16).to_le_bytes());
+    out.extend(header.as_bytes());
+    out.extend(data);
+    out
 }
 
 /// Parses one `.npy` (format 1.0–3.0, little-endian or byte-sized dtypes, C order).
@@ -194,16 +201,7 @@ mod tests {
     use super::*;
 
     fn npy(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
-        let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
-        while (10 + h.len() + 1) % 64 != 0 {
-            h.push(' ');
-        }
-        h.push('\n');
-        let mut out = b"\x93NUMPY\x01\x00".to_vec();
-        out.extend((h.len() as u16).to_le_bytes());
-        out.extend(h.as_bytes());
-        out.extend(data);
-        out
+        npy_bytes(descr, shape, data)
     }
 
     #[test]
