@@ -43,7 +43,7 @@ pub struct IqlLosses {
     pub q_loss: f32,
 }
 
-/// The V loss mean(|τ − 1[u < 0]| u²), u = min(target Q)(s, a) − V(s); accumulates V's
+/// The V loss mean(|τ − 𝟙(u < 0)| u²), u = min(target Q)(s, a) − V(s); accumulates V's
 /// gradients.
 pub fn v_loss(critic: &mut IqlCritic, s: &Mat, a: &Mat, tau: f32) -> f32 {
     let q_bar = critic.q_target.min(&vstack(&[a, s]));
