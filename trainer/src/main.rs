@@ -43,7 +43,8 @@ use srpo_train::stages::policy::Weighting;
 #[derive(Debug, Parser)]
 #[command(name = "srpo-train", version, about, long_about)]
 struct Cli {
-    /// Dataset in D4RL layout: .npz with observations, actions, rewards, terminals, timeouts.
+    /// Dataset in D4RL layout (.npz, or .hdf5/.h5 as D4RL ships them): observations, actions,
+    /// rewards, terminals, timeouts (next_observations is not needed).
     #[arg(long, required_unless_present = "bandit", conflicts_with = "bandit")]
     dataset: Option<PathBuf>,
     /// Generate a 2D bandit task instead of reading a dataset (SRPO's toy setting).
@@ -207,11 +208,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             bail!("--beta must be a finite number ≥ 0, got {b}");
         }
         cfg.beta = b;
-    } else if beta_for_task(&task).is_none() {
-        eprintln!(
-            "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
-            cfg.beta
-        );
     }
     cfg.weighting = cli.weighting;
     cfg.baseline = cli.baseline;
@@ -249,6 +245,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         cfg.expectile,
         cli.preset
     );
+    if cli.beta.is_none() && beta_for_task(&task).is_none() {
+        eprintln!(
+            "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
+            cfg.beta
+        );
+    }
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();

@@ -119,7 +119,7 @@ pub fn train(
     } else {
         None
     };
-    let critic = if need_critic && opts.stage != StageSel::Behavior {
+    let critic = if need_critic {
         let (c, r) = critic_stage(data, cfg, opts, &fp)?;
         report.stages.push(r);
         Some(c)
@@ -343,6 +343,14 @@ fn finish_stage(
     Ok(())
 }
 
+/// `--stage policy` needs the other two stages finished (or given).
+fn missing_stage(stage: &str, out: &Path, flag: &str) -> TrainError {
+    TrainError::Stage(format!(
+        "--stage policy needs a finished {stage} stage: {} does not exist (run --stage {stage}, or --stage all, or give {flag} FILE)",
+        finished_path(out, stage).display()
+    ))
+}
+
 fn stage_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
     TrainError::Stage(format!("{}: {e}", path.display()))
 }
@@ -446,6 +454,9 @@ fn behavior_stage(
     })? {
         return Ok(found);
     }
+    if opts.stage == StageSel::Policy {
+        return Err(missing_stage(NAME, &opts.out, "--behavior-ckpt"));
+    }
     let plan = cfg.preset.behavior;
     let mut rng = stage_rng(cfg.seed, 1);
     let mut st = BehaviorStage::new(cfg.preset.behavior_spec, dims.0, dims.1, 3e-4, &mut rng);
@@ -504,6 +515,9 @@ fn critic_stage(
         load_critic(p, t, dims)
     })? {
         return Ok(found);
+    }
+    if opts.stage == StageSel::Policy {
+        return Err(missing_stage(NAME, &opts.out, "--critic-ckpt"));
     }
     let plan = cfg.preset.critic;
     let iql = IqlConfig {
