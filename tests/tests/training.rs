@@ -179,8 +179,13 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
         "5000",
         "--preset",
         "tiny",
+        // short behaviour and critic stages: the test is about the policy stage's snapshot
+        "--behavior-steps",
+        "500",
+        "--critic-steps",
+        "500",
         "--policy-steps",
-        "6000",
+        "4000",
         "--save-every",
         "1000",
         "--snapshot-secs",
@@ -237,7 +242,7 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
             .starts_with("reused")
     );
     assert!(
-        stages[2]["steps"].as_u64().expect("steps") < 6000,
+        stages[2]["steps"].as_u64().expect("steps") < 4000,
         "continued, not restarted"
     );
     assert_eq!(
@@ -371,8 +376,13 @@ fn a_running_server_swaps_in_each_version_the_trainer_writes() {
         "5000",
         "--preset",
         "tiny",
+        // quality does not matter here, only that versions keep coming
+        "--behavior-steps",
+        "500",
+        "--critic-steps",
+        "500",
         "--policy-steps",
-        "8000",
+        "5000",
         "--save-every",
         "500",
     ])
