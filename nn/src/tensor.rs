@@ -96,29 +96,27 @@ pub fn gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut
     }
 }
 
-/// `gemm` for m == 1 or k == 1 with explicit loops.
+/// `gemm` for m == 1 or k == 1 with explicit loops (no allocation: a one-row or one-column
+/// operand is contiguous whichever way it is transposed).
 fn thin_gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut Mat) {
-    let at = |i: usize, p: usize| if op_a == Op::N { a[(i, p)] } else { a[(p, i)] };
-    let (m, k) = dims(a, op_a);
+    let av = a.as_slice();
     let n = c.ncols();
     let scale = |v: f32| if beta == 0.0 { 0.0 } else { beta * v };
-    if k == 1 {
-        let av: Vec<f32> = (0..m).map(|i| alpha * at(i, 0)).collect();
+    if dims(a, op_a).1 == 1 {
         for j in 0..n {
             let bj = if op_b == Op::N { b[(0, j)] } else { b[(j, 0)] };
-            for (cv, av) in c.column_mut(j).iter_mut().zip(&av) {
-                *cv = scale(*cv) + av * bj;
+            for (cv, av) in c.column_mut(j).iter_mut().zip(av) {
+                *cv = scale(*cv) + alpha * av * bj;
             }
         }
         return;
     }
     // m == 1: one dot product per column of op(b)
-    let ar: Vec<f32> = (0..k).map(|p| at(0, p)).collect();
     for j in 0..n {
         let dot: f32 = if op_b == Op::N {
-            b.column(j).iter().zip(&ar).map(|(x, y)| x * y).sum()
+            b.column(j).iter().zip(av).map(|(x, y)| x * y).sum()
         } else {
-            (0..k).map(|p| b[(j, p)] * ar[p]).sum()
+            av.iter().enumerate().map(|(p, y)| b[(j, p)] * y).sum()
         };
         c[(0, j)] = scale(c[(0, j)]) + alpha * dot;
     }

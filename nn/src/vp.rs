@@ -35,6 +35,37 @@ impl VpSchedule {
         (1.0 - self.alpha(t).powi(2)).sqrt()
     }
 
+    /// Half the log-SNR, λ_t = log α_t − log σ_t (DPM-Solver's time variable).
+    pub fn lambda(&self, t: f64) -> f64 {
+        let la = self.log_alpha(t);
+        la - 0.5 * (-(2.0 * la).exp_m1()).ln()
+    }
+
+    /// The time whose −2 log α_t is `l` (so α_t² = e^−l): the root of
+    /// (β1 − β0) t²/2 + β0 t − l = 0, in the cancellation-free form.
+    fn time_for_neg_log_alpha2(&self, l: f64) -> f64 {
+        let d = self.beta_1 - self.beta_0;
+        2.0 * l / (self.beta_0 + (self.beta_0 * self.beta_0 + 2.0 * d * l).sqrt())
+    }
+
+    /// The time whose α_t² is `alpha_bar` (a discrete DDPM step's noise level on this
+    /// continuous schedule).
+    pub fn time_for_alpha_bar(&self, alpha_bar: f64) -> f64 {
+        self.time_for_neg_log_alpha2(-alpha_bar.ln())
+    }
+
+    /// The time whose λ_t is `lambda` (inverse of [`VpSchedule::lambda`]).
+    pub fn time_for_lambda(&self, lambda: f64) -> f64 {
+        // −2 log α = log(1 + e^{−2λ}), computed without overflow for very negative λ
+        let x = -2.0 * lambda;
+        let l = if x > 30.0 {
+            x + (-x).exp().ln_1p()
+        } else {
+            x.exp().ln_1p()
+        };
+        self.time_for_neg_log_alpha2(l)
+    }
+
     /// `(α_t, σ_t)` in f32 for a batch of times, computed as upstream does: in f32, σ from
     /// α through `sqrt(1 − α²)`.
     pub fn alpha_sigma_f32(&self, t: f32) -> (f32, f32) {
@@ -70,6 +101,16 @@ mod tests {
             assert!((vs * vs - s2).abs() < 1e-8);
             // the table prints the ratio to 4–6 significant digits
             assert!(((va / vs) - r).abs() / r < 1e-4, "ratio({t})");
+            // the inverses give the time back
+            assert!(
+                (vp.time_for_alpha_bar(va * va) - t).abs() < 1e-9,
+                "t(ᾱ) at {t}"
+            );
+            assert!(
+                (vp.time_for_lambda(vp.lambda(t)) - t).abs() < 1e-9,
+                "t(λ) at {t}"
+            );
+            assert!((vp.lambda(t) - (va / vs).ln()).abs() < 1e-9, "λ({t})");
         }
     }
 }

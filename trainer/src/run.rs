@@ -683,20 +683,12 @@ fn policy_stage(
         out: &opts.out,
         data,
         cfg,
-        behavior: ComponentWeights::new(
-            "behavior",
-            behavior.spec,
-            &behavior.spec.tensors(s, a),
-            behavior.to_tensors(),
-        )
-        .map_err(|e| TrainError::Write(e.to_string()))?,
-        critic: ComponentWeights::new(
-            "critic",
-            critic.spec,
-            &critic.spec.tensors(s, a),
-            critic.to_tensors(),
-        )
-        .map_err(|e| TrainError::Write(e.to_string()))?,
+        behavior: behavior
+            .to_component()
+            .map_err(|e| TrainError::Write(e.to_string()))?,
+        critic: critic
+            .to_component(s, a)
+            .map_err(|e| TrainError::Write(e.to_string()))?,
         next: next_version(&opts.out)?,
         written: Vec::new(),
     };

@@ -12,18 +12,33 @@ const PARALLEL_ELEMENTS: usize = 1 << 18;
 
 /// Applies `act` to every element of the pre-activation `x`.
 pub fn activation_forward(act: Activation, x: &Mat) -> Mat {
-    if act == Activation::Identity {
-        return x.clone();
-    }
+    let mut y = x.clone();
     if x.len() < PARALLEL_ELEMENTS {
-        return x.map(|v| value(act, v));
+        apply(act, y.as_mut_slice());
+    } else {
+        y.as_mut_slice()
+            .par_chunks_mut(PARALLEL_ELEMENTS / 4)
+            .for_each(|y| apply(act, y));
     }
-    let mut y = Mat::zeros(x.nrows(), x.ncols());
-    y.as_mut_slice()
-        .par_chunks_mut(PARALLEL_ELEMENTS / 4)
-        .zip(x.as_slice().par_chunks(PARALLEL_ELEMENTS / 4))
-        .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, &x)| *y = value(act, x)));
     y
+}
+
+/// Applies `act` to every element of `x` in place, on the calling thread (the sampler's
+/// allocation-free inference path; its batches are small).
+pub fn activation_in_place(act: Activation, x: &mut Mat) {
+    apply(act, x.as_mut_slice());
+}
+
+/// One loop per activation, so each vectorises.
+fn apply(act: Activation, x: &mut [f32]) {
+    match act {
+        Activation::Identity => {}
+        Activation::Mish => x.iter_mut().for_each(|v| *v = mish(*v)),
+        Activation::Relu => x
+            .iter_mut()
+            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
+        other => x.iter_mut().for_each(|v| *v = other.apply(*v)),
+    }
 }
 
 /// `dx = dy ⊙ act'(x)` for the pre-activation `x` of the forward pass.
@@ -49,22 +64,38 @@ pub fn activation_backward(act: Activation, x: &Mat, dy: &Mat) -> Mat {
     dx
 }
 
-/// The activation; Mish with one exp: tanh(ln(1 + eˣ)) = n(n + 2)/(n(n + 2) + 2), n = eˣ
-/// (equal to [`Activation::apply`] within f32 rounding; identity above PyTorch's softplus
-/// threshold of 20).
-fn value(act: Activation, x: f32) -> f32 {
-    match act {
-        Activation::Mish => {
-            if x > 20.0 {
-                x
-            } else {
-                let n = x.exp();
-                let w = n * (n + 2.0);
-                x * w / (w + 2.0)
-            }
-        }
-        other => other.apply(x),
-    }
+/// Mish with one exp: tanh(ln(1 + eˣ)) = n(n + 2)/(n(n + 2) + 2), n = eˣ (equal to
+/// [`Activation::apply`] within f32 rounding; identity above PyTorch's softplus threshold of
+/// 20).
+#[inline(always)]
+fn mish(x: f32) -> f32 {
+    let n = exp(x.min(20.0));
+    let w = n * (n + 2.0);
+    if x > 20.0 { x } else { x * w / (w + 2.0) }
+}
+
+/// eˣ in f32 to about one ulp (Cephes' expf: round x·log₂e to k by the 1.5·2²³ trick,
+/// reduce by k·ln 2 in two parts, degree-6 polynomial, scale by 2ᵏ through the exponent
+/// bits), 0 below −87.3. Written without branches or calls so that the element-wise loops
+/// vectorise; libm's expf is a call per element and made Mish cost as much as the GEMMs.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2²³
+    let xc = x.clamp(-87.3, 88.3);
+    let t = xc * std::f32::consts::LOG2_E + MAGIC;
+    let k = t - MAGIC;
+    let r = xc - k * 0.693_359_4 - k * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    // k = t's low mantissa bits minus the magic's
+    let ki = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
+    let scale = f32::from_bits(((ki + 127) as u32) << 23);
+    if x < -87.3 { 0.0 } else { e * scale }
 }
 
 fn derivative(act: Activation, x: f32) -> f32 {
@@ -85,7 +116,7 @@ fn derivative(act: Activation, x: f32) -> f32 {
             if x > 20.0 {
                 1.0
             } else {
-                let n = x.exp();
+                let n = exp(x);
                 let w = n * (n + 2.0);
                 let t = w / (w + 2.0);
                 let sig = n / (1.0 + n);
@@ -101,17 +132,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn polynomial_exp_is_within_two_ulp_of_libm() {
+        for i in -87_000..88_000 {
+            let x = i as f32 * 1e-3 + 1.234e-4;
+            let (fast, libm) = (exp(x), x.exp());
+            assert!(
+                (fast - libm).abs() <= 2.5e-7 * libm,
+                "{x}: {fast} vs {libm}"
+            );
+        }
+        assert_eq!(exp(-100.0), 0.0);
+        assert_eq!(exp(0.0), 1.0);
+    }
+
+    #[test]
     fn one_exp_mish_equals_the_reference_definition() {
         for i in -4000..4000 {
             let x = i as f32 * 0.01;
-            let (fast, reference) = (value(Activation::Mish, x), Activation::Mish.apply(x));
+            let (fast, reference) = (mish(x), Activation::Mish.apply(x));
             assert!(
                 (fast - reference).abs() <= 2e-6 * (1.0 + reference.abs()),
                 "{x}: {fast} vs {reference}"
             );
         }
         // eˣ underflows to 0 far left: mish → 0, no NaN
-        assert_eq!(value(Activation::Mish, -200.0), 0.0);
+        assert_eq!(mish(-200.0), 0.0);
         assert_eq!(derivative(Activation::Mish, -200.0), 0.0);
     }
 }

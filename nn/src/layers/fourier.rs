@@ -21,17 +21,21 @@ impl GaussianFourier {
 
     /// `[2n, batch]` features for times `t` (sin rows first, then cos rows).
     pub fn forward(&self, t: &[f32]) -> Mat {
-        let n = self.w.len();
-        let mut out = Mat::zeros(2 * n, t.len());
-        for (j, &tj) in t.iter().enumerate() {
-            let mut col = out.column_mut(j);
-            for (i, &w) in self.w.iter().enumerate() {
-                let u = phase(tj, w);
-                col[i] = u.sin();
-                col[n + i] = u.cos();
-            }
+        let mut out = Mat::zeros(2 * self.w.len(), t.len());
+        for (&tj, mut col) in t.iter().zip(out.column_iter_mut()) {
+            self.forward_into(tj, col.as_mut_slice());
         }
         out
+    }
+
+    /// The `2n` features of one time into `out` (sin first, then cos).
+    pub fn forward_into(&self, t: f32, out: &mut [f32]) {
+        let n = self.w.len();
+        for (i, &w) in self.w.iter().enumerate() {
+            let u = phase(t, w);
+            out[i] = u.sin();
+            out[n + i] = u.cos();
+        }
     }
 
     /// d loss / d t for each time, given d loss / d features.

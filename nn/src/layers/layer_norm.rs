@@ -58,6 +58,22 @@ impl LayerNorm {
         (y, LayerNormCache { xhat, inv_std })
     }
 
+    /// Normalises every column of `x` into `y` (same shape), keeping nothing for a backward
+    /// pass; equal to [`LayerNorm::forward`]'s output.
+    pub fn forward_into(&self, x: &Mat, y: &mut Mat) {
+        let n = x.nrows() as f32;
+        let g = self.weight.value.as_slice();
+        let b = self.bias.value.as_slice();
+        for (xc, mut yc) in x.column_iter().zip(y.column_iter_mut()) {
+            let mean = xc.iter().sum::<f32>() / n;
+            let var = xc.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+            let is = 1.0 / (var + self.eps).sqrt();
+            for (((y, x), g), b) in yc.iter_mut().zip(xc.iter()).zip(g).zip(b) {
+                *y = (*x - mean) * is * g + b;
+            }
+        }
+    }
+
     /// Accumulates dγ, dβ and returns dx.
     pub fn backward(&mut self, cache: &LayerNormCache, dy: &Mat) -> Mat {
         let n = dy.nrows() as f32;

@@ -56,11 +56,19 @@ impl Linear {
 
     /// `y = W x + b` for a `[in, batch]` input.
     pub fn forward(&self, x: &Mat) -> Mat {
+        let mut y = Mat::zeros(self.out_dim(), x.ncols());
+        self.forward_into(x, &mut y);
+        y
+    }
+
+    /// `y = W x + b` into a preallocated `[out, batch]` matrix.
+    pub fn forward_into(&self, x: &Mat, y: &mut Mat) {
         // start from the broadcast bias and accumulate the product into it (one pass fewer)
         let b = self.b.value.as_slice();
-        let mut y = Mat::from_fn(self.out_dim(), x.ncols(), |r, _| b[r]);
-        gemm(1.0, &self.w.value, Op::N, x, Op::N, 1.0, &mut y);
-        y
+        for mut col in y.column_iter_mut() {
+            col.as_mut_slice().copy_from_slice(b);
+        }
+        gemm(1.0, &self.w.value, Op::N, x, Op::N, 1.0, y);
     }
 
     /// Accumulates `dW += dy xᵀ` and `db += Σ dy` for the input `x` of the forward pass.

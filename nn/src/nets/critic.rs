@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use srpo_model_format::{Activation, ComponentWeights, CriticSpec, Tensor};
+use srpo_model_format::{Activation, ComponentWeights, CriticSpec, Tensor, WeightsError};
 
 use super::{LoadError, Mlp};
 use crate::layers::Param;
@@ -120,6 +120,17 @@ impl IqlCritic {
             v: load("vf.v.", obs_dim)?,
             spec,
         })
+    }
+
+    /// The critic as a model file's `critic` component, for observation and action widths
+    /// `obs_dim`, `act_dim`.
+    pub fn to_component(
+        &self,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<ComponentWeights<CriticSpec>, WeightsError> {
+        let table = self.spec.tensors(obs_dim, act_dim);
+        ComponentWeights::new("critic", self.spec, &table, self.to_tensors())
     }
 
     /// The tensors under upstream names (without the `critic.` prefix).

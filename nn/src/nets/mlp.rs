@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 use srpo_model_format::{Activation, Linear as LinearWeights, PolicyWeights, Tensor};
 
 use super::{LoadError, load_linear, store_linear};
-use crate::layers::{Linear, Param, activation_backward, activation_forward};
+use crate::layers::{Linear, Param, activation_backward, activation_forward, activation_in_place};
+use crate::packed::PackedLinear;
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -30,6 +31,68 @@ pub struct MlpTape {
     pre: Vec<Mat>,
     /// The network's output.
     pub output: Mat,
+}
+
+/// A frozen [`Mlp`], its layers packed for inference.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PackedMlp {
+    layers: Vec<PackedLinear>,
+    activation: Activation,
+    output_activation: Activation,
+}
+
+/// Every layer's output buffer for [`PackedMlp::forward_into`] at one batch size.
+#[derive(Debug, Clone)]
+pub struct MlpScratch {
+    outputs: Vec<Mat>,
+}
+
+impl MlpScratch {
+    /// Buffers for `net` at `batch` columns.
+    pub fn new(net: &PackedMlp, batch: usize) -> Self {
+        MlpScratch {
+            outputs: net
+                .layers
+                .iter()
+                .map(|l| Mat::zeros(l.out_dim(), batch))
+                .collect(),
+        }
+    }
+}
+
+impl PackedMlp {
+    /// Packs `net`'s current weights.
+    pub fn new(net: &Mlp) -> Self {
+        PackedMlp {
+            layers: net.layers.iter().map(PackedLinear::new).collect(),
+            activation: net.activation,
+            output_activation: net.output_activation,
+        }
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.layers.first().map_or(0, PackedLinear::in_dim)
+    }
+
+    /// Output for a `[in, batch]` input into preallocated buffers; nothing is allocated.
+    /// Equal to [`Mlp::forward`] up to summation rounding.
+    pub fn forward_into<'s>(&self, x: &Mat, scratch: &'s mut MlpScratch) -> &'s Mat {
+        let outs = &mut scratch.outputs;
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            let (done, rest) = outs.split_at_mut(i);
+            let input = if i == 0 { x } else { &done[i - 1] };
+            l.forward_into(input, &mut rest[0]);
+            let act = if i == last {
+                self.output_activation
+            } else {
+                self.activation
+            };
+            activation_in_place(act, &mut rest[0]);
+        }
+        &outs[last]
+    }
 }
 
 impl Mlp {

@@ -6,15 +6,41 @@ mod mlp;
 mod score_net;
 
 pub use critic::{IqlCritic, TwinQ};
-pub use mlp::{Mlp, MlpTape};
-pub use score_net::{ScoreNet, ScoreNetTape};
+pub use mlp::{Mlp, MlpScratch, MlpTape, PackedMlp};
+pub use score_net::{PackedScoreNet, ScoreNet, ScoreNetScratch, ScoreNetTape};
 
 use std::collections::BTreeMap;
 
-use srpo_model_format::Tensor;
+use srpo_model_format::{
+    Activation, BehaviorSpec, CriticSpec, ModelFile, ModelInfo, Tensor, WeightsError,
+};
 
 use crate::layers::Linear;
+use crate::rng::Rng;
 use crate::tensor::Mat;
+
+/// A complete model file with freshly initialised networks (PyTorch's initialisation): the
+/// Dirac policy `obs → hidden → hidden → act` (ReLU, tanh), the behaviour model and the
+/// critic of the given widths. Latency benchmarks and tests serve it; its actions mean nothing.
+pub fn initial_model(
+    info: ModelInfo,
+    (obs_dim, act_dim): (usize, usize),
+    policy_hidden: usize,
+    behavior: BehaviorSpec,
+    critic: CriticSpec,
+    rng: &mut Rng,
+) -> Result<ModelFile, WeightsError> {
+    let policy = Mlp::init(
+        &[obs_dim, policy_hidden, policy_hidden, act_dim],
+        Activation::Relu,
+        Activation::Tanh,
+        rng,
+    );
+    let mut m = ModelFile::new(info, policy.to_policy_weights()?);
+    m.behavior = Some(ScoreNet::init(behavior, obs_dim, act_dim, rng).to_component()?);
+    m.critic = Some(IqlCritic::init(critic, obs_dim, act_dim, rng).to_component(obs_dim, act_dim)?);
+    Ok(m)
+}
 
 /// A diffusion noise predictor ε(x_t, t, s): the learned [`ScoreNet`] (in evaluation mode) or
 /// an analytic one ([`crate::mixture::GaussianMixture`]) for tests.

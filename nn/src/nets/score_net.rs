@@ -6,13 +6,14 @@
 
 use std::collections::BTreeMap;
 
-use srpo_model_format::{Activation, BehaviorSpec, ComponentWeights, Tensor};
+use srpo_model_format::{Activation, BehaviorSpec, ComponentWeights, Tensor, WeightsError};
 
 use super::{LoadError, load_linear, store_linear, tensor};
 use crate::layers::{
     Dropout, GaussianFourier, LayerNorm, LayerNormCache, Linear, Param, activation_backward,
-    activation_forward,
+    activation_forward, activation_in_place,
 };
+use crate::packed::PackedLinear;
 use crate::rng::Rng;
 use crate::tensor::{Mat, vstack};
 
@@ -64,6 +65,128 @@ struct BlockTape {
     ln_out: Mat,
     f1: Mat,
     g: Mat,
+}
+
+/// A frozen [`ScoreNet`] in evaluation mode, its layers packed for inference: what a
+/// diffusion sampler evaluates on its N candidates, at one time and one state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PackedScoreNet {
+    spec: BehaviorSpec,
+    obs_dim: usize,
+    act_dim: usize,
+    embed: GaussianFourier,
+    cond0: PackedLinear,
+    cond2: PackedLinear,
+    fc: PackedLinear,
+    blocks: Vec<(LayerNorm, PackedLinear, PackedLinear)>,
+    out_fc: PackedLinear,
+}
+
+/// Buffers for [`PackedScoreNet::forward_into`] at one batch size.
+#[derive(Debug, Clone)]
+pub struct ScoreNetScratch {
+    emb: Mat,
+    c1: Mat,
+    temb: Mat,
+    input: Mat,
+    h: Mat,
+    ln: Mat,
+    f1: Mat,
+    output: Mat,
+}
+
+impl ScoreNetScratch {
+    /// Buffers for `net` at `batch` columns.
+    pub fn new(net: &PackedScoreNet, batch: usize) -> Self {
+        let (s, a) = (net.spec, net.act_dim);
+        ScoreNetScratch {
+            emb: Mat::zeros(2 * s.fourier, 1),
+            c1: Mat::zeros(s.cond, 1),
+            temb: Mat::zeros(s.cond, 1),
+            input: Mat::zeros(a + net.obs_dim + s.cond, batch),
+            h: Mat::zeros(s.hidden, batch),
+            ln: Mat::zeros(s.hidden, batch),
+            f1: Mat::zeros(s.ff, batch),
+            output: Mat::zeros(a, batch),
+        }
+    }
+
+    /// The batch size the buffers hold.
+    pub fn batch(&self) -> usize {
+        self.h.ncols()
+    }
+}
+
+impl PackedScoreNet {
+    /// Packs `net`'s current weights (the unused `residual` layers are left out).
+    pub fn new(net: &ScoreNet) -> Self {
+        PackedScoreNet {
+            spec: net.spec,
+            obs_dim: net.obs_dim,
+            act_dim: net.act_dim,
+            embed: net.embed.clone(),
+            cond0: PackedLinear::new(&net.cond0),
+            cond2: PackedLinear::new(&net.cond2),
+            fc: PackedLinear::new(&net.fc),
+            blocks: net
+                .blocks
+                .iter()
+                .map(|b| {
+                    (
+                        b.layer_norm.clone(),
+                        PackedLinear::new(&b.fc1),
+                        PackedLinear::new(&b.fc2),
+                    )
+                })
+                .collect(),
+            out_fc: PackedLinear::new(&net.out_fc),
+        }
+    }
+
+    /// Observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Action width.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// ε̂ for `x_t [act, B]` at one time `t` and one state `s [obs]` shared by every column,
+    /// into preallocated buffers: nothing is allocated. Equal to [`ScoreNet::forward`] with
+    /// `t` and `s` repeated, up to summation rounding.
+    pub fn forward_into<'s>(
+        &self,
+        x_t: &Mat,
+        t: f32,
+        s: &[f32],
+        scratch: &'s mut ScoreNetScratch,
+    ) -> &'s Mat {
+        let w = &mut *scratch;
+        self.embed.forward_into(t, w.emb.as_mut_slice());
+        // the time embedding is the same for every column: one column's worth of work
+        self.cond0.forward_into(&w.emb, &mut w.c1);
+        activation_in_place(MISH, &mut w.c1);
+        self.cond2.forward_into(&w.c1, &mut w.temb);
+        let (a, o) = (self.act_dim, self.obs_dim);
+        for (j, mut col) in w.input.column_iter_mut().enumerate() {
+            let col = col.as_mut_slice();
+            col[..a].copy_from_slice(x_t.column(j).as_slice());
+            col[a..a + o].copy_from_slice(s);
+            col[a + o..].copy_from_slice(w.temb.as_slice());
+        }
+        self.fc.forward_into(&w.input, &mut w.h);
+        for (ln, fc1, fc2) in &self.blocks {
+            ln.forward_into(&w.h, &mut w.ln);
+            fc1.forward_into(&w.ln, &mut w.f1);
+            activation_in_place(MISH, &mut w.f1);
+            fc2.forward_add(&w.f1, &mut w.h);
+        }
+        activation_in_place(MISH, &mut w.h);
+        self.out_fc.forward_into(&w.h, &mut w.output);
+        &w.output
+    }
 }
 
 impl ScoreNet {
@@ -277,6 +400,12 @@ impl ScoreNet {
             out_fc: load_linear(t, "main.out_fc", act_dim, h)?,
             dropout: Dropout { p: 0.1 },
         })
+    }
+
+    /// The network as a model file's `behavior` component.
+    pub fn to_component(&self) -> Result<ComponentWeights<BehaviorSpec>, WeightsError> {
+        let table = self.spec.tensors(self.obs_dim, self.act_dim);
+        ComponentWeights::new("behavior", self.spec, &table, self.to_tensors())
     }
 
     /// The tensors under upstream names (without the `diffusion_behavior.` prefix).

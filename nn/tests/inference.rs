@@ -1,0 +1,60 @@
+//! The packed, allocation-free inference paths give what the training forward passes give.
+
+use srpo_model_format::{Activation, BehaviorSpec};
+use srpo_nn::nets::{Mlp, MlpScratch, PackedMlp, PackedScoreNet, ScoreNet, ScoreNetScratch};
+use srpo_nn::rng::Rng;
+use srpo_nn::tensor::Mat;
+
+fn randn(rows: usize, cols: usize, rng: &mut Rng) -> Mat {
+    Mat::from_fn(rows, cols, |_, _| rng.normal())
+}
+
+fn assert_close(a: &Mat, b: &Mat, what: &str) {
+    assert_eq!(a.shape(), b.shape(), "{what}");
+    for (x, y) in a.iter().zip(b.iter()) {
+        assert!(
+            (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+            "{what}: {x} vs {y}"
+        );
+    }
+}
+
+#[test]
+fn packed_score_net_equals_forward_with_repeated_time_and_state() {
+    let mut rng = Rng::new(3);
+    let spec = BehaviorSpec {
+        fourier: 16,
+        cond: 32,
+        hidden: 64,
+        blocks: 3,
+        ff: 128,
+    };
+    let (s_dim, a_dim, batch) = (7, 3, 20);
+    let net = ScoreNet::init(spec, s_dim, a_dim, &mut rng);
+    let x = randn(a_dim, batch, &mut rng);
+    let s: Vec<f32> = (0..s_dim).map(|_| rng.normal()).collect();
+    let packed = PackedScoreNet::new(&net);
+    let mut scratch = ScoreNetScratch::new(&packed, batch);
+    for t in [0.02f32, 0.37, 0.98] {
+        let states = Mat::from_fn(s_dim, batch, |r, _| s[r]);
+        let expected = net.forward(&x, &vec![t; batch], &states);
+        let got = packed.forward_into(&x, t, &s, &mut scratch);
+        assert_close(got, &expected, &format!("t = {t}"));
+    }
+}
+
+#[test]
+fn packed_mlp_equals_forward() {
+    let mut rng = Rng::new(4);
+    let net = Mlp::init(
+        &[9, 32, 32, 1],
+        Activation::Relu,
+        Activation::Identity,
+        &mut rng,
+    );
+    let x = randn(9, 17, &mut rng);
+    let packed = PackedMlp::new(&net);
+    let mut scratch = MlpScratch::new(&packed, 17);
+    let expected = net.forward(&x);
+    assert_close(packed.forward_into(&x, &mut scratch), &expected, "mlp");
+}
