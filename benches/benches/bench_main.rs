@@ -2,4 +2,8 @@
 
 mod benchmarks;
 
-criterion::criterion_main!(benchmarks::forward::benches, benchmarks::format::benches);
+criterion::criterion_main!(
+    benchmarks::forward::benches,
+    benchmarks::format::benches,
+    benchmarks::sampler::benches
+);

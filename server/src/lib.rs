@@ -2,7 +2,8 @@
 //! iceoryx2 request-response until SIGINT/SIGTERM (or a stop flag), so tests and embedders
 //! start the real server in-process or as a child.
 //!
-//! Layout: [`registry`] holds the served model (behind an `ArcSwap`, so a reload is one
+//! Layout: [`actor`] is what computes an answer (SRPO's policy or a diffusion sampler);
+//! [`registry`] holds the served model (behind an `ArcSwap`, so a reload is one
 //! pointer swap and in-flight requests finish on the version they started with) and every
 //! version of the model directory, with the operator's pin; [`reload`] is the watcher thread
 //! that rescans the directory on inotify events and on a polling interval; `serve` runs the
@@ -11,6 +12,7 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod actor;
 pub mod registry;
 pub mod reload;
 mod serve;
@@ -21,8 +23,8 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+pub use actor::{ActorConfig, PolicyKind};
 pub use serve::run_until;
-use srpo_policy::Kernel;
 pub use srpo_wire::WaitMode;
 
 /// Everything the server needs to start.
@@ -54,8 +56,8 @@ pub struct Config {
     pub domain: Option<String>,
     /// iceoryx2 root directory (tests use a private one).
     pub iox_root: Option<PathBuf>,
-    /// Forward kernel; `None` picks the fastest this CPU runs.
-    pub kernel: Option<Kernel>,
+    /// What to compute from the model file (SRPO's policy or a diffusion sampler) and how.
+    pub actor: ActorConfig,
 }
 
 impl Config {
@@ -73,7 +75,7 @@ impl Config {
             stats_interval: Some(Duration::from_secs(10)),
             domain: None,
             iox_root: None,
-            kernel: None,
+            actor: ActorConfig::default(),
         }
     }
 }

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use srpo_policy::Kernel;
-use srpo_server::{Config, WaitMode};
+use srpo_server::{ActorConfig, Config, PolicyKind, WaitMode};
 
 /// Serve an SRPO policy to controller processes over iceoryx2 shared memory.
 ///
@@ -18,6 +18,13 @@ use srpo_server::{Config, WaitMode};
 /// and temp files are never served. `srpo-client versions|pin|unpin|rollback` control it. Invalid requests (wrong length, NaN,
 /// unknown protocol, expired deadline) get an error status; the server never stops on bad
 /// input. Logs go to stderr (RUST_LOG=debug shows every rejected request).
+///
+/// --policy chooses what answers: SRPO's deterministic policy (one small MLP forward, the
+/// default), or a diffusion-sampling baseline over the file's behaviour model and critic —
+/// idql (DDPM T=5, N=64, argmax of min twin-Q), sfbc (DPM-Solver-3, 15 evaluations, N=32,
+/// four of softmax(100·Q) averaged), dql (DDPM T=5 with the posterior variance, N=50, one
+/// draw from softmax(Q)). Samplers need files with a behaviour model and critic (srpo-train
+/// writes them); other files are rejected.
 #[derive(Debug, Parser)]
 #[command(name = "srpo-server", version, about, long_about)]
 struct Args {
@@ -54,9 +61,24 @@ struct Args {
     /// Log as JSON lines instead of human-readable text.
     #[arg(long)]
     log_json: bool,
-    /// Forward kernel (auto: the fastest this CPU supports).
+    /// SRPO's forward kernel (auto: the fastest this CPU supports).
     #[arg(long, default_value = "auto", value_parser = ["auto", "avx512", "avx2", "portable"])]
     kernel: String,
+    /// What answers requests: srpo (the policy), or a diffusion sampler idql, sfbc, dql.
+    #[arg(long, default_value = "srpo", value_parser = ["srpo", "idql", "sfbc", "dql"])]
+    policy: String,
+    /// Samplers: candidate actions per request (default: idql 64, sfbc 32, dql 50).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    candidates: Option<u32>,
+    /// Samplers: DDPM steps (idql, dql; default 5) or DPM-Solver evaluations (sfbc; default 15).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    steps: Option<u32>,
+    /// Samplers: threads the candidates are split over, the serving thread included.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=256))]
+    sampler_threads: u32,
+    /// Samplers: seed of the sampling noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     /// iceoryx2 domain: only clients with the same domain see this server.
     #[arg(long, env = "SRPO_DOMAIN")]
     domain: Option<String>,
@@ -87,7 +109,14 @@ fn main() -> ExitCode {
         stats_interval: (args.stats_secs > 0).then(|| Duration::from_secs(args.stats_secs)),
         domain: args.domain,
         iox_root: args.iox_root,
-        kernel: Kernel::from_name(&args.kernel),
+        actor: ActorConfig {
+            kind: PolicyKind::from_name(&args.policy).unwrap_or(PolicyKind::Srpo),
+            kernel: Kernel::from_name(&args.kernel),
+            candidates: args.candidates.map(|n| n as usize),
+            steps: args.steps.map(|n| n as usize),
+            threads: args.sampler_threads as usize,
+            seed: args.seed,
+        },
         ..Config::new(args.models, args.service)
     };
     match srpo_server::run(&config) {

@@ -13,13 +13,14 @@ use std::time::{Instant, SystemTime};
 
 use arc_swap::ArcSwap;
 use srpo_model_format::{FormatError, ModelFile};
-use srpo_policy::{Kernel, Policy};
+
+use crate::actor::{Actor, ActorConfig, PrepareError};
 
 /// A prepared model and where it came from.
 #[derive(Debug)]
 pub struct Served {
-    /// The runnable policy.
-    pub policy: Policy,
+    /// What computes the actions.
+    pub actor: Actor,
     /// Its `model_version`.
     pub version: u64,
     /// The file it was loaded from.
@@ -48,9 +49,14 @@ pub enum LoadError {
         /// Files that failed validation.
         rejected: usize,
     },
-    /// The kernel asked for is not supported here.
-    #[error(transparent)]
-    Kernel(#[from] srpo_policy::KernelUnavailable),
+    /// The newest model could not be prepared.
+    #[error("preparing {}: {error}", path.display())]
+    Prepare {
+        /// The model file.
+        path: PathBuf,
+        /// Why.
+        error: PrepareError,
+    },
 }
 
 /// Why a control command was refused.
@@ -132,6 +138,14 @@ fn dims_of(m: &ModelFile) -> (usize, usize) {
     (m.policy.obs_dim(), m.policy.act_dim())
 }
 
+fn unservable(version: u64, why: &str) -> Rejection {
+    Rejection {
+        version: Some(version),
+        kind: "components",
+        reason: why.to_string(),
+    }
+}
+
 fn dims_rejection(version: u64, (s, a): (usize, usize), (so, ao): (usize, usize)) -> Rejection {
     Rejection {
         version: Some(version),
@@ -169,7 +183,7 @@ pub struct Registry {
     current: ArcSwap<Served>,
     control: Mutex<Control>,
     dir: PathBuf,
-    kernel: Option<Kernel>,
+    actor: ActorConfig,
     obs_dim: usize,
     act_dim: usize,
     swaps: AtomicU64,
@@ -179,9 +193,11 @@ pub struct Registry {
 }
 
 impl Registry {
-    /// Scans `dir` and serves its highest valid version. That model fixes the service's dims;
-    /// files of other dims are rejected, now and later. Every file is read once.
-    pub fn open(dir: &Path, kernel: Option<Kernel>) -> Result<Self, LoadError> {
+    /// Scans `dir` and serves its highest valid version, prepared as `actor` says. That model
+    /// fixes the service's dims; files of other dims, and files `actor` cannot serve (a sampler
+    /// needs the behaviour model and critic), are rejected, now and later. Every file is read
+    /// once.
+    pub fn open(dir: &Path, actor: ActorConfig) -> Result<Self, LoadError> {
         std::fs::read_dir(dir).map_err(|error| LoadError::Dir {
             path: dir.to_path_buf(),
             error,
@@ -193,7 +209,12 @@ impl Registry {
             let Some(fp) = fingerprint(&path) else {
                 continue;
             };
-            let outcome = match ModelFile::read(&path) {
+            let outcome = match ModelFile::read(&path)
+                .map_err(|e| rejection_of(&e))
+                .and_then(|m| match actor.unservable(&m) {
+                    Some(why) => Err(unservable(m.info.model_version, why)),
+                    None => Ok(m),
+                }) {
                 Ok(m) => {
                     let outcome = Outcome::Valid {
                         version: m.info.model_version,
@@ -208,9 +229,10 @@ impl Registry {
                     }
                     outcome
                 }
-                Err(e) => {
-                    rejections.push((path.clone(), rejection_of(&e)));
-                    Outcome::Rejected { version: None }
+                Err(r) => {
+                    let version = r.version;
+                    rejections.push((path.clone(), r));
+                    Outcome::Rejected { version }
                 }
             };
             control.known.insert(
@@ -225,8 +247,11 @@ impl Registry {
             path: dir.to_path_buf(),
             rejected: rejections.len(),
         })?;
-        let policy = prepare(&model, kernel)?;
-        let service_dims = (policy.obs_dim(), policy.act_dim());
+        let actor_now = Actor::prepare(&model, &actor).map_err(|error| LoadError::Prepare {
+            path: path.clone(),
+            error,
+        })?;
+        let service_dims = (actor_now.obs_dim(), actor_now.act_dim());
         for (p, k) in &mut control.known {
             if let Outcome::Valid { version, dims, .. } = k.outcome
                 && dims != service_dims
@@ -241,14 +266,14 @@ impl Registry {
         control.history.push(version);
         let registry = Registry {
             current: ArcSwap::from_pointee(Served {
-                policy,
+                actor: actor_now,
                 version,
                 path,
                 noticed: Instant::now(),
             }),
             control: Mutex::new(control),
             dir: dir.to_path_buf(),
-            kernel,
+            actor,
             obs_dim: service_dims.0,
             act_dim: service_dims.1,
             swaps: AtomicU64::new(0),
@@ -376,6 +401,9 @@ impl Registry {
     /// Reads a file and checks it fits the service.
     fn examine(&self, path: &Path) -> Result<ModelFile, Rejection> {
         let m = ModelFile::read(path).map_err(|e| rejection_of(&e))?;
+        if let Some(why) = self.actor.unservable(&m) {
+            return Err(unservable(m.info.model_version, why));
+        }
         let service = (self.obs_dim, self.act_dim);
         if dims_of(&m) != service {
             return Err(dims_rejection(m.info.model_version, dims_of(&m), service));
@@ -426,10 +454,10 @@ impl Registry {
         if model.info.model_version != version {
             return Err(load(format!("{} changed its version", path.display())));
         }
-        let policy = prepare(&model, self.kernel).map_err(|e| load(e.to_string()))?;
+        let actor = Actor::prepare(&model, &self.actor).map_err(|e| load(e.to_string()))?;
         let old = self.current().version;
         self.current.store(Arc::new(Served {
-            policy,
+            actor,
             version,
             path: path.clone(),
             noticed,
@@ -555,16 +583,6 @@ fn highest_valid(control: &Control) -> Option<u64> {
             Outcome::Rejected { .. } => None,
         })
         .max()
-}
-
-fn prepare(
-    model: &ModelFile,
-    kernel: Option<Kernel>,
-) -> Result<Policy, srpo_policy::KernelUnavailable> {
-    match kernel {
-        Some(k) => Policy::with_kernel(&model.policy, k),
-        None => Ok(Policy::new(&model.policy)),
-    }
 }
 
 /// A short category for the rejected-files counters.

@@ -94,13 +94,16 @@ impl State {
         } else if header.deadline_unix_ns != 0 && unix_now_ns() > header.deadline_unix_ns {
             Status::DeadlineExpired
         } else {
-            match served.policy.act(obs, &mut response.action[..self.act_dim]) {
+            match served.actor.act(obs, &mut response.action[..self.act_dim]) {
                 Ok(()) => {
                     response.act_len = self.act_dim as u32;
                     Status::Ok
                 }
-                // sizes were checked above; stay defensive rather than panic
-                Err(_) => Status::WrongObsLen,
+                // sizes were checked above: this is a bug, reported and survived
+                Err(e) => {
+                    tracing::error!(seq = header.seq, error = %e, "computing the action failed");
+                    Status::Internal
+                }
             }
         };
         if status != Status::Ok {
@@ -284,9 +287,9 @@ impl State {
 
 /// Serves until SIGINT/SIGTERM or until `stop` is set.
 pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeError> {
-    let registry = Arc::new(Registry::open(&config.models, config.kernel)?);
+    let registry = Arc::new(Registry::open(&config.models, config.actor)?);
     let served = registry.current();
-    let (obs_dim, act_dim) = (served.policy.obs_dim(), served.policy.act_dim());
+    let (obs_dim, act_dim) = (served.actor.obs_dim(), served.actor.act_dim());
     if act_dim > MAX_ACT || obs_dim > MAX_OBS {
         return Err(ServeError::Config(format!(
             "model {} has obs_dim {obs_dim} / act_dim {act_dim}; the wire protocol carries at most {MAX_OBS} / {MAX_ACT}",
@@ -298,7 +301,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         model_version = served.version,
         obs_dim,
         act_dim,
-        kernel = %served.policy.kernel(),
+        policy = %served.actor.describe(),
         "loaded model"
     );
     let first_version = served.version;

@@ -11,7 +11,7 @@ pub struct Stats {
     started: Instant,
     /// Requests answered, any status.
     pub requests: u64,
-    errors: [u64; 5],
+    errors: [u64; 6],
     service_ns: Histogram<u64>,
     last_report: Instant,
     requests_at_last_report: u64,
@@ -30,7 +30,7 @@ impl Stats {
         Stats {
             started: now,
             requests: 0,
-            errors: [0; 5],
+            errors: [0; 6],
             // 1 ns .. 60 s at 3 significant digits
             service_ns: Histogram::new_with_bounds(1, 60_000_000_000, 3)
                 .expect("constant histogram bounds are valid"),

@@ -199,10 +199,23 @@ impl Drop for Proc {
 
 /// Starts `srpo-server` on `models` in `env`, and waits until it answers status requests.
 pub fn start_server(env: &IoxEnv, models: &Path, service: &str, wait: &str, log: &Path) -> Proc {
+    start_server_with(env, models, service, wait, &[], log)
+}
+
+/// [`start_server`] with extra command-line arguments (e.g. `--policy idql`).
+pub fn start_server_with(
+    env: &IoxEnv,
+    models: &Path,
+    service: &str,
+    wait: &str,
+    extra: &[&str],
+    log: &Path,
+) -> Proc {
     let mut cmd = Command::new(cargo_bin("srpo-server", "srpo-server"));
     cmd.arg("--models")
         .arg(models)
         .args(["--service", service, "--wait", wait, "--cleanup-ms", "100"])
+        .args(extra)
         .args(env.args());
     let mut p = Proc::spawn("srpo-server", cmd, log);
     wait_for_server(env, service, &mut p, log);

@@ -26,3 +26,23 @@ fn act_does_not_allocate_after_warm_up() {
         assert_eq!(info.count_total, 0, "{kernel}: act_batch allocated");
     }
 }
+
+#[test]
+fn a_diffusion_sampler_allocates_nothing_per_action() {
+    use srpo_diffusion::{LearnedSampler, SamplerConfig, SamplerKind};
+    let model = srpo_tests::tiny_full_model(1, 4);
+    let obs = [0.1f32, -0.2, 0.3, 0.0, 0.5];
+    let mut action = [0.0f32; 2];
+    for kind in SamplerKind::ALL {
+        // one thread: every step of the action runs on the measured thread
+        let s = LearnedSampler::from_model(&model, SamplerConfig::new(kind))
+            .unwrap_or_else(|e| panic!("{e}"));
+        s.act(&obs, &mut action).unwrap_or_else(|e| panic!("{e}"));
+        let info = allocation_counter::measure(|| {
+            for _ in 0..20 {
+                s.act(&obs, &mut action).unwrap_or_else(|e| panic!("{e}"));
+            }
+        });
+        assert_eq!(info.count_total, 0, "{}: act allocated", kind.name());
+    }
+}

@@ -10,6 +10,8 @@ mod no_alloc;
 mod reload;
 /// Write → read round trips and the atomic writer.
 mod roundtrip;
+/// The diffusion samplers served: equal to in-process, files they cannot use refused.
+mod samplers;
 /// The server as a child process with real clients: correctness under load, bad input,
 /// killed clients and servers, shutdown.
 mod serving;

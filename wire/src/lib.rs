@@ -108,6 +108,8 @@ pub enum Status {
     NonFinite = 3,
     /// The request arrived after its deadline.
     DeadlineExpired = 4,
+    /// The server failed to compute the action (a bug, logged there); retrying may succeed.
+    Internal = 5,
     /// A status code this client does not know (a newer server).
     Unknown = u32::MAX,
 }
@@ -121,6 +123,7 @@ impl Status {
             2 => Status::WrongObsLen,
             3 => Status::NonFinite,
             4 => Status::DeadlineExpired,
+            5 => Status::Internal,
             _ => Status::Unknown,
         }
     }
@@ -133,6 +136,7 @@ impl Status {
             Status::WrongObsLen => "wrong_obs_len",
             Status::NonFinite => "non_finite",
             Status::DeadlineExpired => "deadline_expired",
+            Status::Internal => "internal",
             Status::Unknown => "unknown",
         }
     }
@@ -489,6 +493,7 @@ mod tests {
             Status::WrongObsLen,
             Status::NonFinite,
             Status::DeadlineExpired,
+            Status::Internal,
         ] {
             assert_eq!(Status::from_u32(s as u32), s);
         }
