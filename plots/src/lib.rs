@@ -31,13 +31,27 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
 }
 
-/// How the y axis is scaled.
+/// How an axis is scaled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum YScale {
+pub enum Scale {
     /// Linear.
     Linear,
     /// Logarithmic (non-positive values are skipped).
     Log,
+}
+
+/// Widens `[lo, hi]` a little (linear) or to a decade-friendly range (log) so nothing sits
+/// on the frame, and makes an empty range non-empty.
+fn padded(lo: f64, hi: f64, scale: Scale) -> (f64, f64) {
+    match scale {
+        Scale::Log if hi <= lo => (lo / 2.0, hi * 2.0),
+        Scale::Log => (lo / 1.25, hi * 1.25),
+        Scale::Linear if hi <= lo => (lo - 1.0, hi + 1.0),
+        Scale::Linear => {
+            let pad = (hi - lo) * 0.05;
+            (lo - pad, hi + pad)
+        }
+    }
 }
 
 fn register_font() {
@@ -47,14 +61,13 @@ fn register_font() {
     });
 }
 
-/// Draws `series` as lines in a `width × height` PNG at `path`.
+/// Draws `series` as lines in a 960×540 PNG at `path`, each axis linear or logarithmic.
 pub fn line_chart(
     path: &Path,
     title: &str,
-    x_label: &str,
-    y_label: &str,
+    (x_label, y_label): (&str, &str),
     series: &[Series],
-    y_scale: YScale,
+    (x_scale, y_scale): (Scale, Scale),
 ) -> Result<(), PlotError> {
     register_font();
     let err = |reason: String| PlotError {
@@ -62,7 +75,10 @@ pub fn line_chart(
         reason,
     };
     let keep = |&(x, y): &(f64, f64)| {
-        x.is_finite() && y.is_finite() && (y_scale == YScale::Linear || y > 0.0)
+        x.is_finite()
+            && y.is_finite()
+            && (x_scale == Scale::Linear || x > 0.0)
+            && (y_scale == Scale::Linear || y > 0.0)
     };
     let points: Vec<(f64, f64)> = series
         .iter()
@@ -71,7 +87,7 @@ pub fn line_chart(
     if points.is_empty() {
         return Err(err("no finite points to draw".into()));
     }
-    let (mut x0, mut x1, mut y0, mut y1) = points.iter().fold(
+    let (x0, x1, y0, y1) = points.iter().fold(
         (
             f64::INFINITY,
             f64::NEG_INFINITY,
@@ -80,20 +96,12 @@ pub fn line_chart(
         ),
         |(a, b, c, d), &(x, y)| (a.min(x), b.max(x), c.min(y), d.max(y)),
     );
-    if x1 <= x0 {
-        x1 = x0 + 1.0;
-    }
-    if y1 <= y0 {
-        (y0, y1) = if y_scale == YScale::Log {
-            (y0 / 2.0, y1 * 2.0)
-        } else {
-            (y0 - 1.0, y1 + 1.0)
-        };
-    } else if y_scale == YScale::Linear {
-        let pad = (y1 - y0) * 0.05;
-        (y0, y1) = (y0 - pad, y1 + pad);
-    }
-    x0 = x0.min(x1);
+    let (x0, x1) = if x_scale == Scale::Linear && x1 > x0 {
+        (x0, x1)
+    } else {
+        padded(x0, x1, x_scale)
+    };
+    let (y0, y1) = padded(y0, y1, y_scale);
     let root = BitMapBackend::new(path, (960, 540)).into_drawing_area();
     let draw = |e: &dyn std::fmt::Display| err(e.to_string());
     root.fill(&WHITE).map_err(|e| draw(&e))?;
@@ -103,10 +111,9 @@ pub fn line_chart(
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70);
-    let colors = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
     macro_rules! draw_series {
         ($chart:expr) => {{
-            let mut chart = $chart;
+            let mut chart = $chart.map_err(|e| draw(&e))?;
             chart
                 .configure_mesh()
                 .x_desc(x_label)
@@ -115,7 +122,7 @@ pub fn line_chart(
                 .draw()
                 .map_err(|e| draw(&e))?;
             for (i, s) in series.iter().enumerate() {
-                let color = colors[i % colors.len()];
+                let color = COLORS[i % COLORS.len()];
                 chart
                     .draw_series(LineSeries::new(
                         s.points.iter().copied().filter(keep),
@@ -129,6 +136,7 @@ pub fn line_chart(
             }
             chart
                 .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 14))
@@ -136,20 +144,107 @@ pub fn line_chart(
                 .map_err(|e| draw(&e))?;
         }};
     }
-    match y_scale {
-        YScale::Linear => draw_series!(
-            builder
-                .build_cartesian_2d(x0..x1, y0..y1)
-                .map_err(|e| draw(&e))?
-        ),
-        YScale::Log => draw_series!(
-            builder
-                .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
-                .map_err(|e| draw(&e))?
-        ),
+    match (x_scale, y_scale) {
+        (Scale::Linear, Scale::Linear) => {
+            draw_series!(builder.build_cartesian_2d(x0..x1, y0..y1))
+        }
+        (Scale::Linear, Scale::Log) => {
+            draw_series!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale()))
+        }
+        (Scale::Log, Scale::Linear) => {
+            draw_series!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1))
+        }
+        (Scale::Log, Scale::Log) => {
+            draw_series!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale()))
+        }
     }
     root.present().map_err(|e| draw(&e))?;
     Ok(())
+}
+
+/// Draws one bar per `(label, value)` on a logarithmic value axis (values spanning decades,
+/// e.g. latencies from µs to ms), each bar labelled with its value, in a 960×540 PNG.
+pub fn bar_chart_log(
+    path: &Path,
+    title: &str,
+    y_label: &str,
+    bars: &[(String, f64)],
+) -> Result<(), PlotError> {
+    register_font();
+    let err = |reason: String| PlotError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bars: Vec<&(String, f64)> = bars
+        .iter()
+        .filter(|(_, v)| v.is_finite() && *v > 0.0)
+        .collect();
+    if bars.is_empty() {
+        return Err(err("no positive values to draw".into()));
+    }
+    let lo = bars.iter().map(|b| b.1).fold(f64::INFINITY, f64::min);
+    let hi = bars.iter().map(|b| b.1).fold(f64::NEG_INFINITY, f64::max);
+    let (y0, y1) = (lo / 3.0, hi * 3.0);
+    let root = BitMapBackend::new(path, (960, 540)).into_drawing_area();
+    let draw = |e: &dyn std::fmt::Display| err(e.to_string());
+    root.fill(&WHITE).map_err(|e| draw(&e))?;
+    let n = bars.len();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(60)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..n as f64, (y0..y1).log_scale())
+        .map_err(|e| draw(&e))?;
+    let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n * 2 + 1)
+        .x_label_formatter(&|x| {
+            let i = (x - 0.5).round();
+            if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() {
+                labels[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc(y_label)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| draw(&e))?;
+    for (i, (_, v)) in bars.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        let x = i as f64;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(x + 0.15, y0), (x + 0.85, *v)],
+                color.filled(),
+            )))
+            .map_err(|e| draw(&e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                format_value(*v),
+                (x + 0.3, *v * 1.15),
+                ("sans-serif", 14),
+            )))
+            .map_err(|e| draw(&e))?;
+    }
+    root.present().map_err(|e| draw(&e))?;
+    Ok(())
+}
+
+const COLORS: [RGBColor; 6] = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+
+/// Three significant digits.
+fn format_value(v: f64) -> String {
+    if v >= 100.0 {
+        format!("{v:.0}")
+    } else if v >= 10.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.2}")
+    }
 }
 
 #[cfg(test)]
@@ -167,10 +262,9 @@ mod tests {
         line_chart(
             &path,
             "loss",
-            "step",
-            "loss",
+            ("step", "loss"),
             std::slice::from_ref(&s),
-            YScale::Log,
+            (Scale::Linear, Scale::Log),
         )
         .expect("draws");
         let bytes = std::fs::read(&path).expect("written");
@@ -179,7 +273,43 @@ mod tests {
             name: "nan".into(),
             points: vec![(1.0, f64::NAN)],
         };
-        let e = line_chart(&path, "t", "x", "y", &[empty], YScale::Linear).unwrap_err();
+        let lin = (Scale::Linear, Scale::Linear);
+        let e = line_chart(&path, "t", ("x", "y"), &[empty], lin).unwrap_err();
         assert!(e.to_string().contains("no finite points"), "{e}");
+    }
+
+    #[test]
+    fn draws_a_log_x_cdf_and_a_log_bar_chart() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cdf = Series {
+            name: "latency".into(),
+            points: (1..100)
+                .map(|i| (i as f64 * 10.0, i as f64 / 100.0))
+                .collect(),
+        };
+        let path = dir.path().join("cdf.png");
+        line_chart(
+            &path,
+            "cdf",
+            ("µs", "fraction"),
+            &[cdf],
+            (Scale::Log, Scale::Linear),
+        )
+        .expect("draws");
+        assert!(
+            std::fs::read(&path)
+                .expect("written")
+                .starts_with(b"\x89PNG")
+        );
+        let bars = vec![("srpo".to_string(), 3.0), ("idql".to_string(), 7000.0)];
+        let path = dir.path().join("bars.png");
+        bar_chart_log(&path, "p50", "µs", &bars).expect("draws");
+        assert!(
+            std::fs::read(&path)
+                .expect("written")
+                .starts_with(b"\x89PNG")
+        );
+        let e = bar_chart_log(&path, "p50", "µs", &[("x".into(), 0.0)]).unwrap_err();
+        assert!(e.to_string().contains("no positive values"), "{e}");
     }
 }

@@ -1,5 +1,7 @@
 //! One integration-test binary (one link on a 2-core machine), a module per purpose.
 
+/// `srpo-bench` end to end: every policy kind in its markdown, JSON and PNG output.
+mod bench_cli;
 /// Hostile and mutated model files: every one a typed error, no panic, bounded memory.
 mod corpus;
 /// The forward pass against PyTorch's golden outputs, through both import paths.

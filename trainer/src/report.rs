@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use srpo_plots::{Series, YScale, line_chart};
+use srpo_plots::{Scale, Series, line_chart};
 
 use crate::TrainError;
 
@@ -146,14 +146,13 @@ impl StageLog {
             })
             .collect();
         let path = dir.join(format!("{}.png", self.stage));
-        let scale = if log_y { YScale::Log } else { YScale::Linear };
+        let scale = if log_y { Scale::Log } else { Scale::Linear };
         line_chart(
             &path,
             &format!("{} stage", self.stage),
-            "step",
-            "loss",
+            ("step", "loss"),
             &series,
-            scale,
+            (Scale::Linear, scale),
         )
         .map_err(|e| TrainError::Plot(e.to_string()))
     }

@@ -1,12 +1,15 @@
-//! `srpo-latency`: cross-process round-trip latency of the SRPO server and of the transports it
-//! is measured against, in one run, variants interleaved, bounded in count and time.
+//! `srpo-bench`: SRPO's deterministic policy against the diffusion-sampling baselines (IDQL,
+//! SfBC-style, Diffusion-QL-style) served by the same `srpo-server`, and the transports the
+//! server is measured against, in one run: variants interleaved over rounds, bounded in count
+//! and time; a markdown table, a JSON file and PNG plots.
 //!
-//! Two tables:
-//! - transport only: an echo server (no model) answering the same request and response bytes
-//!   over iceoryx2 (spin and block), a blocking Unix-domain socket and TCP loopback, at several
-//!   observation sizes;
-//! - the full SRPO round trip (obs 17 → act 6, HalfCheetah dims, the real `srpo-server` with
-//!   the forward pass), spin and block, next to a UDS server running the same forward.
+//! Rows:
+//! - `forward`: the in-process computation of an action (SRPO's forward; a sampler's N
+//!   candidates, T steps and selection) on 1 and on `--sampler-threads` threads;
+//! - `end_to_end`: client → `srpo-server --policy KIND` → client over iceoryx2 (spin; block),
+//!   and SRPO over a blocking Unix-domain socket with the same forward;
+//! - transport only (`policy` = `echo`): a server without a model over iceoryx2, UDS and TCP
+//!   at several observation sizes.
 #![forbid(unsafe_code)]
 
 use std::io::{Read, Write};
@@ -20,53 +23,80 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::{Parser, Subcommand};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
+use indicatif::{ProgressBar, ProgressStyle};
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
-use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
+use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
+use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
 use srpo_policy::Policy;
+use srpo_server::actor::{Actor, ActorConfig, PolicyKind};
 use srpo_wire::{
     MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServiceNames, iceoryx_config,
     policy_attributes,
 };
 
-/// Cross-process round-trip latency: SRPO server (spin, block) vs UDS and TCP baselines.
+/// SRPO vs diffusion-sampling baselines, in-process and through the server, plus transports.
 ///
-/// Every measurement block starts its server process, warms up, times N requests one at a
-/// time from this process, and stops the server, so no idle spinning server steals CPU from
-/// another variant. Variants are interleaved over the rounds, the order rotated and reversed
-/// every other round; report the per-round medians next to the pooled percentiles.
+/// With no arguments it benchmarks a built-in model of HalfCheetah dims (obs 17, act 6; the
+/// paper's networks: policy 256×256, behaviour ScoreNet 3 blocks of 256→1024, twin Q 256×256)
+/// with random weights, which is fine for latency, and finishes in about two minutes. Every
+/// end-to-end measurement starts its own server process, warms up, times requests one at a
+/// time from this process and stops the server, so no idle spinning server steals CPU from the
+/// next variant. Variants are interleaved over the rounds (order rotated, reversed every other
+/// round). Samplers are served with --sampler-threads threads in block mode and one thread in
+/// spin mode (a spinning client, a spinning server thread and a helper would oversubscribe two
+/// cores). Writes report.md, report.json and the plots into --out.
 #[derive(Debug, Parser)]
-#[command(name = "srpo-latency", version, about, long_about)]
+#[command(name = "srpo-bench", version, about, long_about)]
 struct Cli {
-    /// Timed requests per variant and round.
-    #[arg(long, default_value_t = 20_000)]
+    /// A trained model file (needs the behaviour model and critic for the sampler rows);
+    /// default: the built-in random model of HalfCheetah dims.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Policy kinds to measure.
+    #[arg(long, value_delimiter = ',', default_value = "srpo,idql,sfbc,dql")]
+    policies: Vec<String>,
+    /// Timed requests per round for SRPO and transport-only variants.
+    #[arg(long, default_value_t = 10_000)]
     n: u64,
+    /// Timed actions per round for sampler variants (each takes milliseconds).
+    #[arg(long, default_value_t = 40)]
+    n_sampler: u64,
     /// Rounds over all variants.
     #[arg(long, default_value_t = 3)]
     rounds: usize,
-    /// Observation sizes (floats) for the transport-only table.
+    /// Observation sizes (floats) of the transport-only rows; `--sizes ''` for none.
     #[arg(long, value_delimiter = ',', default_value = "17,1024,65536")]
-    sizes: Vec<usize>,
-    /// Pin the server to CPU 1 and this client to CPU 0.
+    sizes: Vec<String>,
+    /// Threads a sampler splits its candidates over (in-process rows and block-mode server).
+    #[arg(long, default_value_t = 2)]
+    sampler_threads: usize,
+    /// Pin the server's serving thread to CPU 1 and this client to CPU 0.
     #[arg(long)]
     pin: bool,
-    /// Server's --block-spin-us in the adaptive block variant.
+    /// Server's --block-spin-us in the adaptive SRPO block variant.
     #[arg(long, default_value_t = 50)]
     server_block_spin_us: u64,
-    /// Client's block_spin in the adaptive block variant, µs.
+    /// Client's block_spin in the adaptive SRPO block variant, µs.
     #[arg(long, default_value_t = 20)]
     client_block_spin_us: u64,
     /// Sleep this many µs between requests (1000 = a 1 kHz control loop; 0 = back to back).
     #[arg(long, default_value_t = 0)]
     gap_us: u64,
     /// Stop starting new measurements after this many seconds.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = 100)]
     max_seconds: u64,
-    /// Also write the rows as JSON to this file.
+    /// Directory for report.md, report.json, latency_cdf.png and p50_by_policy.png.
+    #[arg(long, default_value = "bench-report")]
+    out: PathBuf,
+    /// Also write the JSON rows to this file.
     #[arg(long)]
     json: Option<PathBuf>,
     /// The srpo-server binary (default: next to this one).
     #[arg(long)]
     server_bin: Option<PathBuf>,
+    /// No progress bar (log lines instead).
+    #[arg(long)]
+    no_progress: bool,
     #[command(subcommand)]
     role: Option<Role>,
 }
@@ -103,6 +133,7 @@ enum Role {
     },
 }
 
+/// Action width of the echo servers (HalfCheetah's).
 const ACT: usize = 6;
 const RESPONSE_BYTES: usize = 32 + 4 * MAX_ACT;
 
@@ -288,6 +319,7 @@ fn serve_echo_iox(
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Transport {
+    InProcess,
     IoxSpin,
     IoxBlock,
     Uds,
@@ -297,6 +329,7 @@ enum Transport {
 impl Transport {
     fn name(self) -> &'static str {
         match self {
+            Transport::InProcess => "in-process",
             Transport::IoxSpin => "iceoryx2 spin",
             Transport::IoxBlock => "iceoryx2 block",
             Transport::Uds => "UDS blocking",
@@ -307,11 +340,55 @@ impl Transport {
 
 #[derive(Debug, Clone)]
 struct Variant {
-    path: &'static str, // "transport" | "srpo"
+    /// `None`: a transport-only echo server.
+    policy: Option<PolicyKind>,
     transport: Transport,
     obs: usize,
-    /// Block mode with short spins before sleeping (`--server-block-spin-us`, `--client-block-spin-us`).
+    /// Block mode with short spins before sleeping (SRPO's adaptive variant).
     adaptive: bool,
+    /// Sampler threads.
+    threads: usize,
+}
+
+impl Variant {
+    fn policy_name(&self) -> &'static str {
+        self.policy.map_or("echo", PolicyKind::name)
+    }
+
+    fn path(&self) -> &'static str {
+        if self.transport == Transport::InProcess {
+            "forward"
+        } else {
+            "end_to_end"
+        }
+    }
+
+    fn is_sampler(&self) -> bool {
+        matches!(self.policy, Some(PolicyKind::Sampler(_)))
+    }
+
+    fn label(&self, cli: &Cli) -> String {
+        let threads = if self.threads == 1 {
+            "thread"
+        } else {
+            "threads"
+        };
+        match (self.transport, self.policy) {
+            (Transport::InProcess, Some(PolicyKind::Sampler(_))) => {
+                format!("in-process, {} {threads}", self.threads)
+            }
+            (Transport::Uds, Some(_)) => "UDS blocking + same forward".into(),
+            (Transport::IoxBlock, Some(PolicyKind::Srpo)) if self.adaptive => format!(
+                "iceoryx2 block, polling window: server {} µs, client {} µs",
+                cli.server_block_spin_us, cli.client_block_spin_us
+            ),
+            (Transport::IoxBlock, Some(PolicyKind::Srpo)) => "iceoryx2 block, no spin".into(),
+            (t, Some(PolicyKind::Sampler(_))) => {
+                format!("{}, {} {threads}", t.name(), self.threads)
+            }
+            (t, _) => t.name().into(),
+        }
+    }
 }
 
 struct Row {
@@ -327,8 +404,97 @@ struct Ctx {
     dir: tempfile::TempDir,
     models: PathBuf,
     model_file: PathBuf,
+    model: ModelFile,
     domain: String,
     counter: u32,
+}
+
+fn new_hist() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("constant histogram bounds")
+}
+
+/// The built-in model: HalfCheetah dims, the paper's networks, random weights.
+fn builtin_model() -> Result<ModelFile> {
+    let info = ModelInfo {
+        model_version: 1,
+        dataset: Some("built-in benchmark model (random weights)".into()),
+        ..ModelInfo::default()
+    };
+    srpo_nn::nets::initial_model(
+        info,
+        (17, ACT),
+        256,
+        BehaviorSpec::default(),
+        CriticSpec::default(),
+        &mut srpo_nn::rng::Rng::new(7),
+    )
+    .map_err(|e| anyhow!("building the benchmark model: {e}"))
+}
+
+fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
+    let obs = model.policy.obs_dim();
+    let mut kinds = Vec::new();
+    for name in &cli.policies {
+        let kind = PolicyKind::from_name(name)
+            .ok_or_else(|| anyhow!("--policies: unknown kind `{name}` (srpo, idql, sfbc, dql)"))?;
+        let probe = ActorConfig {
+            kind,
+            ..ActorConfig::default()
+        };
+        match probe.unservable(model) {
+            Some(why) => eprintln!("warning: skipping {name}: the model has {why}"),
+            None => kinds.push(kind),
+        }
+    }
+    let threads = cli.sampler_threads.max(1);
+    let v = |policy, transport, adaptive, threads| Variant {
+        policy: Some(policy),
+        transport,
+        obs,
+        adaptive,
+        threads,
+    };
+    let mut out = Vec::new();
+    for &kind in &kinds {
+        if kind == PolicyKind::Srpo {
+            out.push(v(kind, Transport::InProcess, false, 1));
+            out.push(v(kind, Transport::IoxSpin, false, 1));
+            out.push(v(kind, Transport::IoxBlock, true, 1));
+            out.push(v(kind, Transport::IoxBlock, false, 1));
+            out.push(v(kind, Transport::Uds, false, 1));
+        } else {
+            out.push(v(kind, Transport::InProcess, false, 1));
+            if threads > 1 {
+                out.push(v(kind, Transport::InProcess, false, threads));
+            }
+            out.push(v(kind, Transport::IoxSpin, false, 1));
+            out.push(v(kind, Transport::IoxBlock, false, threads));
+        }
+    }
+    for size in cli.sizes.iter().filter(|s| !s.trim().is_empty()) {
+        let size: usize = size
+            .trim()
+            .parse()
+            .map_err(|e| anyhow!("--sizes: `{size}`: {e}"))?;
+        for t in [
+            Transport::IoxSpin,
+            Transport::IoxBlock,
+            Transport::Uds,
+            Transport::Tcp,
+        ] {
+            out.push(Variant {
+                policy: None,
+                transport: t,
+                obs: size,
+                adaptive: false,
+                threads: 1,
+            });
+        }
+    }
+    if out.is_empty() {
+        bail!("nothing to measure");
+    }
+    Ok(out)
 }
 
 fn orchestrate(cli: &Cli) -> Result<()> {
@@ -346,66 +512,45 @@ fn orchestrate(cli: &Cli) -> Result<()> {
     if cli.pin {
         pin_to(0);
     }
+    let model = match &cli.model {
+        Some(p) => ModelFile::read(p).with_context(|| format!("--model {}", p.display()))?,
+        None => builtin_model()?,
+    };
     let dir = tempfile::tempdir()?;
     let models = dir.path().join("models");
     std::fs::create_dir(&models)?;
-    let w = srpo_tests::random_policy(&[17, 256, 256, ACT], &mut srpo_tests::Rng(7), false);
-    let model_file = models.join(default_file_name(1));
-    ModelFile::new(
-        ModelInfo {
-            model_version: 1,
-            ..ModelInfo::default()
-        },
-        w,
-    )
-    .write_atomic(&model_file)?;
+    let model_file = models.join(default_file_name(model.info.model_version));
+    model.write_atomic(&model_file)?;
+    let variants = variants(cli, &model)?;
     let mut ctx = Ctx {
         me,
         server_bin,
         pin: cli.pin,
-        domain: format!("lat{}", std::process::id()),
+        domain: format!("bench{}", std::process::id()),
         dir,
         models,
         model_file,
+        model,
         counter: 0,
     };
-    let mut variants = Vec::new();
-    for &obs in &cli.sizes {
-        for t in [
-            Transport::IoxSpin,
-            Transport::IoxBlock,
-            Transport::Uds,
-            Transport::Tcp,
-        ] {
-            variants.push(Variant {
-                path: "transport",
-                transport: t,
-                obs,
-                adaptive: false,
-            });
-        }
-    }
-    for (t, adaptive) in [
-        (Transport::IoxSpin, false),
-        (Transport::IoxBlock, true),
-        (Transport::IoxBlock, false),
-        (Transport::Uds, false),
-    ] {
-        variants.push(Variant {
-            path: "srpo",
-            transport: t,
-            obs: 17,
-            adaptive,
-        });
-    }
     let mut rows: Vec<Row> = variants
-        .iter()
-        .map(|v| Row {
-            variant: v.clone(),
-            hist: Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("constant bounds"),
+        .into_iter()
+        .map(|variant| Row {
+            variant,
+            hist: new_hist(),
             round_p50: Vec::new(),
         })
         .collect();
+    let total = (rows.len() * cli.rounds) as u64;
+    let bar = if cli.no_progress {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed} (ETA {eta}) {msg}")
+            .expect("constant template"),
+    );
     let started = Instant::now();
     let budget = Duration::from_secs(cli.max_seconds);
     'rounds: for round in 0..cli.rounds {
@@ -420,30 +565,39 @@ fn orchestrate(cli: &Cli) -> Result<()> {
                 rotated
             };
             if started.elapsed() > budget {
-                eprintln!("time budget reached; reporting what was measured");
+                bar.println("time budget reached; reporting what was measured");
                 break 'rounds;
             }
             let v = rows[i].variant.clone();
-            eprintln!(
-                "round {}/{}: {} {} obs={}",
+            let what = format!(
+                "round {}/{}: {} {} {} obs={}",
                 round + 1,
                 cli.rounds,
-                v.path,
-                v.transport.name(),
+                v.policy_name(),
+                v.path(),
+                v.label(cli),
                 v.obs
             );
-            std::thread::sleep(Duration::from_millis(200)); // let the previous server's CPU settle
+            if cli.no_progress {
+                eprintln!("{what}");
+            }
+            bar.set_message(what);
+            if v.transport != Transport::InProcess {
+                // let the previous server's CPU settle
+                std::thread::sleep(Duration::from_millis(200));
+            }
             let h = measure(&mut ctx, &v, cli, Duration::from_micros(cli.gap_us))
                 .with_context(|| format!("{v:?}"))?;
             rows[i]
                 .round_p50
                 .push(h.value_at_quantile(0.5) as f64 / 1e3);
             rows[i].hist.add(&h).map_err(|e| anyhow!("{e:?}"))?;
+            bar.inc(1);
         }
     }
+    bar.finish_and_clear();
     srpo_tests::procs::remove_shm_leftovers(&ctx.domain);
-    report(&rows, cli)?;
-    Ok(())
+    report(&rows, cli, &ctx.model)
 }
 
 fn spawn(mut cmd: Command) -> Result<Child> {
@@ -470,9 +624,16 @@ fn stop(mut child: Child) {
 }
 
 fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histogram<u64>> {
-    let n = cli.n;
+    let (n, warm) = if v.is_sampler() {
+        (cli.n_sampler, 3)
+    } else {
+        (cli.n, 1000)
+    };
+    if v.transport == Transport::InProcess {
+        return measure_forward(ctx, v, n, warm, gap);
+    }
     ctx.counter += 1;
-    let service = format!("lat/{}", ctx.counter);
+    let service = format!("bench/{}", ctx.counter);
     let root = ctx.dir.path().join("iox");
     std::fs::create_dir_all(&root)?;
     let pin_args: Vec<String> = if ctx.pin {
@@ -484,11 +645,13 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
         Transport::IoxSpin => "spin",
         _ => "block",
     };
-    let mut hist = Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("constant bounds");
-    match (v.path, v.transport) {
-        (_, Transport::IoxSpin | Transport::IoxBlock) => {
+    let obs: Vec<f32> = (0..v.obs).map(|i| (i as f32 * 0.1).sin()).collect();
+    let mut hist = new_hist();
+    match v.transport {
+        Transport::InProcess => unreachable!("handled above"),
+        Transport::IoxSpin | Transport::IoxBlock => {
             let mut cmd;
-            if v.path == "srpo" {
+            if let Some(kind) = v.policy {
                 cmd = Command::new(&ctx.server_bin);
                 cmd.arg("--models").arg(&ctx.models).args([
                     "--service",
@@ -497,6 +660,10 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                     wait,
                     "--stats-secs",
                     "0",
+                    "--policy",
+                    kind.name(),
+                    "--sampler-threads",
+                    &v.threads.to_string(),
                 ]);
                 let spin = if v.adaptive {
                     cli.server_block_spin_us
@@ -546,9 +713,8 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
             };
             let result = (|| -> Result<()> {
                 let mut c = PolicyClient::connect(&service, &opts)?;
-                let obs: Vec<f32> = (0..v.obs).map(|i| (i as f32 * 0.1).sin()).collect();
-                let mut out = [0f32; ACT];
-                for _ in 0..1000 {
+                let mut out = [0f32; MAX_ACT];
+                for _ in 0..warm {
                     c.act_into(&obs, &mut out)?;
                 }
                 for _ in 0..n {
@@ -564,7 +730,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
             stop(child);
             result?;
         }
-        (_, Transport::Uds | Transport::Tcp) => {
+        Transport::Uds | Transport::Tcp => {
             let addr = match v.transport {
                 Transport::Uds => ctx
                     .dir
@@ -592,25 +758,24 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                 &addr,
             ]);
             cmd.args(&pin_args);
-            if v.path == "srpo" {
+            if v.policy.is_some() {
                 cmd.arg("--model").arg(&ctx.model_file);
             }
             let child = spawn(cmd)?;
             let result = (|| -> Result<()> {
                 let deadline = Instant::now() + Duration::from_secs(10);
-                let obs: Vec<f32> = (0..v.obs).map(|i| (i as f32 * 0.1).sin()).collect();
                 let mut run = |s: &mut dyn ReadWrite| -> Result<()> {
                     let mut buf = Vec::new();
                     let mut resp = [0u8; RESPONSE_BYTES];
-                    for i in 0..(1000 + n) {
-                        if i >= 1000 && !gap.is_zero() {
+                    for i in 0..(warm + n) {
+                        if i >= warm && !gap.is_zero() {
                             std::thread::sleep(gap);
                         }
                         let t = Instant::now();
                         encode_request(&mut buf, i, &obs);
                         s.write_all(&buf)?;
                         s.read_exact(&mut resp)?;
-                        if i >= 1000 {
+                        if i >= warm {
                             hist.saturating_record(t.elapsed().as_nanos() as u64);
                         }
                     }
@@ -644,60 +809,224 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
     Ok(hist)
 }
 
+/// The action computed in this process, as the server computes it (same `Actor`).
+fn measure_forward(
+    ctx: &Ctx,
+    v: &Variant,
+    n: u64,
+    warm: u64,
+    gap: Duration,
+) -> Result<Histogram<u64>> {
+    let config = ActorConfig {
+        kind: v.policy.unwrap_or(PolicyKind::Srpo),
+        threads: v.threads,
+        ..ActorConfig::default()
+    };
+    let actor = Actor::prepare(&ctx.model, &config)?;
+    let obs: Vec<f32> = (0..actor.obs_dim())
+        .map(|i| (i as f32 * 0.1).sin())
+        .collect();
+    let mut out = vec![0f32; actor.act_dim()];
+    let mut hist = new_hist();
+    for i in 0..(warm + n) {
+        if i >= warm && !gap.is_zero() {
+            std::thread::sleep(gap);
+        }
+        let t = Instant::now();
+        actor.act(&obs, &mut out).map_err(|e| anyhow!(e))?;
+        if i >= warm {
+            hist.saturating_record(t.elapsed().as_nanos() as u64);
+        }
+    }
+    Ok(hist)
+}
+
 trait ReadWrite: Read + Write {}
 impl<T: Read + Write> ReadWrite for T {}
 
-fn report(rows: &[Row], cli: &Cli) -> Result<()> {
-    let us = |h: &Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
-    println!(
-        "| path | transport | obs floats | p50 µs | p99 µs | p99.9 µs | p50 per round µs | n |"
+fn us(h: &Histogram<u64>, q: f64) -> f64 {
+    h.value_at_quantile(q) as f64 / 1e3
+}
+
+fn report(rows: &[Row], cli: &Cli, model: &ModelFile) -> Result<()> {
+    let rows: Vec<&Row> = rows.iter().filter(|r| !r.hist.is_empty()).collect();
+    let mut md = String::new();
+    let dims = format!(
+        "obs {} → act {}",
+        model.policy.obs_dim(),
+        model.policy.act_dim()
     );
-    println!("|---|---|---:|---:|---:|---:|---|---:|");
+    md.push_str(&format!(
+        "# srpo-bench\n\nModel: {} ({dims}).\n\n",
+        cli.model.as_ref().map_or_else(
+            || "built-in, HalfCheetah dims, paper networks, random weights".to_string(),
+            |p| p.display().to_string()
+        )
+    ));
+    md.push_str("| policy | path | transport | obs floats | p50 µs | p99 µs | p99.9 µs | p50 per round µs | n |\n");
+    md.push_str("|---|---|---|---:|---:|---:|---:|---|---:|\n");
     let mut json = Vec::new();
-    for r in rows.iter().filter(|r| !r.hist.is_empty()) {
+    for r in &rows {
         let v = &r.variant;
-        let label = match (v.path, v.transport) {
-            ("srpo", Transport::Uds) => "UDS blocking + same forward".to_string(),
-            ("srpo", Transport::IoxBlock) if v.adaptive => format!(
-                "iceoryx2 block, polling window: server {} µs, client {} µs",
-                cli.server_block_spin_us, cli.client_block_spin_us
-            ),
-            ("srpo", Transport::IoxBlock) => "iceoryx2 block, no spin".to_string(),
-            (_, t) => t.name().to_string(),
-        };
+        let label = v.label(cli);
         let rounds: Vec<String> = r.round_p50.iter().map(|p| format!("{p:.2}")).collect();
-        println!(
-            "| {} | {label} | {} | {:.2} | {:.2} | {:.2} | {} | {} |",
-            if v.path == "srpo" {
-                "SRPO round trip (17→256→256→6)"
-            } else {
-                "transport only"
-            },
+        md.push_str(&format!(
+            "| {} | {} | {label} | {} | {:.2} | {:.2} | {:.2} | {} | {} |\n",
+            v.policy_name(),
+            v.path(),
             v.obs,
             us(&r.hist, 0.5),
             us(&r.hist, 0.99),
             us(&r.hist, 0.999),
             rounds.join(" / "),
             r.hist.len()
-        );
+        ));
         json.push(serde_json::json!({
-            "path": v.path, "transport": label, "obs": v.obs,
+            "policy": v.policy_name(), "path": v.path(), "transport": label, "obs": v.obs,
+            "threads": v.threads,
             "p50_us": us(&r.hist, 0.5), "p99_us": us(&r.hist, 0.99), "p999_us": us(&r.hist, 0.999),
             "n": r.hist.len(),
         }));
     }
-    println!(
-        "\n{} requests per variant and round, {} rounds, gap between requests {} µs, pinned: {}, load average: {}",
+    md.push_str(&ratios(&rows));
+    md.push_str(&format!(
+        "\n{} requests per SRPO/transport variant and round, {} per sampler variant, {} rounds, gap {} µs, pinned: {}, load average at the end: {}\n",
         cli.n,
+        cli.n_sampler,
         cli.rounds,
         cli.gap_us,
         cli.pin,
         std::fs::read_to_string("/proc/loadavg")
             .unwrap_or_default()
             .trim()
-    );
+    ));
+    print!("{md}");
+    std::fs::create_dir_all(&cli.out).with_context(|| format!("--out {}", cli.out.display()))?;
+    let write = |name: &str, text: &str| -> Result<()> {
+        let p = cli.out.join(name);
+        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
+    };
+    write("report.md", &md)?;
+    let json = serde_json::to_string_pretty(&json)?;
+    write("report.json", &json)?;
     if let Some(path) = &cli.json {
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)?;
+        std::fs::write(path, &json).with_context(|| format!("--json {}", path.display()))?;
+    }
+    plots(&rows, cli)?;
+    eprintln!(
+        "wrote {}/{{report.md, report.json, latency_cdf.png, p50_by_policy.png}}",
+        cli.out.display()
+    );
+    Ok(())
+}
+
+/// p50 of the first row matching `policy`, `path` and a transport predicate.
+fn p50(rows: &[&Row], policy: &str, pred: impl Fn(&Variant) -> bool) -> Option<f64> {
+    rows.iter()
+        .find(|r| r.variant.policy_name() == policy && pred(&r.variant))
+        .map(|r| us(&r.hist, 0.5))
+}
+
+/// How many times faster SRPO answers than each sampler, per path and transport.
+fn ratios(rows: &[&Row]) -> String {
+    let mut out = String::from(
+        "\n| SRPO is faster than | forward (1 thread) | forward (sampler threads) | end to end, iceoryx2 spin | end to end, iceoryx2 block (SRPO with polling window) |\n|---|---:|---:|---:|---:|\n",
+    );
+    let fwd = |t: usize| {
+        move |v: &Variant| {
+            v.transport == Transport::InProcess && (v.threads == t || !v.is_sampler())
+        }
+    };
+    let srpo_fwd = p50(rows, "srpo", |v| v.transport == Transport::InProcess);
+    let srpo_spin = p50(rows, "srpo", |v| v.transport == Transport::IoxSpin);
+    // the server's and client's default block mode (with the polling window)
+    let srpo_block = p50(rows, "srpo", |v| {
+        v.transport == Transport::IoxBlock && v.adaptive
+    });
+    let cell = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) if a > 0.0 => format!("{:.0}×", b / a),
+        _ => "–".into(),
+    };
+    for kind in ["idql", "sfbc", "dql"] {
+        if !rows.iter().any(|r| r.variant.policy_name() == kind) {
+            continue;
+        }
+        let max_threads = rows
+            .iter()
+            .filter(|r| r.variant.policy_name() == kind)
+            .map(|r| r.variant.threads)
+            .max()
+            .unwrap_or(1);
+        out.push_str(&format!(
+            "| {kind} | {} | {} | {} | {} |\n",
+            cell(srpo_fwd, p50(rows, kind, fwd(1))),
+            cell(srpo_fwd, p50(rows, kind, fwd(max_threads))),
+            cell(
+                srpo_spin,
+                p50(rows, kind, |v| v.transport == Transport::IoxSpin)
+            ),
+            cell(
+                srpo_block,
+                p50(rows, kind, |v| v.transport == Transport::IoxBlock)
+            ),
+        ));
+    }
+    out
+}
+
+fn plots(rows: &[&Row], cli: &Cli) -> Result<()> {
+    let quantiles: Vec<f64> = (1..200).map(|i| i as f64 / 200.0).collect();
+    let series: Vec<Series> = rows
+        .iter()
+        .filter(|r| r.variant.policy.is_some())
+        .map(|r| Series {
+            name: format!(
+                "{} {} {}",
+                r.variant.policy_name(),
+                r.variant.path(),
+                r.variant.label(cli)
+            ),
+            points: quantiles.iter().map(|&q| (us(&r.hist, q), q)).collect(),
+        })
+        .collect();
+    if !series.is_empty() {
+        line_chart(
+            &cli.out.join("latency_cdf.png"),
+            "latency CDF per policy kind",
+            ("latency, µs (log)", "fraction of requests"),
+            &series,
+            (Scale::Log, Scale::Linear),
+        )?;
+    }
+    let mut bars = Vec::new();
+    for r in rows.iter().filter(|r| r.variant.policy.is_some()) {
+        let v = &r.variant;
+        // one forward and one end-to-end bar per kind: the most threads, iceoryx2 block
+        let keep = match v.transport {
+            Transport::InProcess => !rows.iter().any(|o| {
+                o.variant.policy == v.policy
+                    && o.variant.transport == Transport::InProcess
+                    && o.variant.threads > v.threads
+            }),
+            Transport::IoxBlock => v.adaptive || v.is_sampler(),
+            _ => false,
+        };
+        if keep {
+            let tag = if v.transport == Transport::InProcess {
+                "forward"
+            } else {
+                "e2e block"
+            };
+            bars.push((format!("{} {tag}", v.policy_name()), us(&r.hist, 0.5)));
+        }
+    }
+    if !bars.is_empty() {
+        bar_chart_log(
+            &cli.out.join("p50_by_policy.png"),
+            "p50 latency per policy kind",
+            "p50, µs (log)",
+            &bars,
+        )?;
     }
     Ok(())
 }
