@@ -29,6 +29,12 @@ pub fn activation_in_place(act: Activation, x: &mut Mat) {
     apply(act, x.as_mut_slice());
 }
 
+/// Mish over a buffer (the inference path calls it from code compiled for wider vectors).
+#[inline(always)]
+pub(crate) fn mish_slice(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = mish(*v));
+}
+
 /// One loop per activation, so each vectorises.
 fn apply(act: Activation, x: &mut [f32]) {
     match act {

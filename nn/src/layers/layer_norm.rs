@@ -65,8 +65,8 @@ impl LayerNorm {
         let g = self.weight.value.as_slice();
         let b = self.bias.value.as_slice();
         for (xc, mut yc) in x.column_iter().zip(y.column_iter_mut()) {
-            let mean = xc.iter().sum::<f32>() / n;
-            let var = xc.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+            let mean = lane_sum(xc.as_slice(), |v| v) / n;
+            let var = lane_sum(xc.as_slice(), |v| (v - mean) * (v - mean)) / n;
             let is = 1.0 / (var + self.eps).sqrt();
             for (((y, x), g), b) in yc.iter_mut().zip(xc.iter()).zip(g).zip(b) {
                 *y = (*x - mean) * is * g + b;
@@ -111,4 +111,19 @@ impl LayerNorm {
     pub fn params(&self) -> [&Param; 2] {
         [&self.weight, &self.bias]
     }
+}
+
+/// Σ f(x) with eight partial sums, so the loop vectorises (a single running sum is a chain of
+/// dependent adds); rounds differently from a sequential sum, within f32 precision.
+#[inline(always)]
+fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|v| f(*v)).sum();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += f(*v);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }

@@ -13,7 +13,7 @@ use crate::layers::{
     Dropout, GaussianFourier, LayerNorm, LayerNormCache, Linear, Param, activation_backward,
     activation_forward, activation_in_place,
 };
-use crate::packed::PackedLinear;
+use crate::packed::{PackedLinear, mish_in_place};
 use crate::rng::Rng;
 use crate::tensor::{Mat, vstack};
 
@@ -180,10 +180,10 @@ impl PackedScoreNet {
         for (ln, fc1, fc2) in &self.blocks {
             ln.forward_into(&w.h, &mut w.ln);
             fc1.forward_into(&w.ln, &mut w.f1);
-            activation_in_place(MISH, &mut w.f1);
+            mish_in_place(&mut w.f1);
             fc2.forward_add(&w.f1, &mut w.h);
         }
-        activation_in_place(MISH, &mut w.h);
+        mish_in_place(&mut w.h);
         self.out_fc.forward_into(&w.h, &mut w.output);
         &w.output
     }
