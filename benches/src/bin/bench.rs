@@ -44,7 +44,8 @@ use srpo_wire::{
 /// next variant. Variants are interleaved over the rounds (order rotated, reversed every other
 /// round). Samplers are served with --sampler-threads threads in block mode and one thread in
 /// spin mode (a spinning client, a spinning server thread and a helper would oversubscribe two
-/// cores). Writes report.md, report.json and the plots into --out.
+/// cores). Writes report.md, report.json and the plots into --out. With --eval it also runs
+/// episodes with every policy kind and reports the return next to the latency (quality.json).
 #[derive(Debug, Parser)]
 #[command(name = "srpo-bench", version, about, long_about)]
 struct Cli {
@@ -97,6 +98,14 @@ struct Cli {
     /// No progress bar (log lines instead).
     #[arg(long)]
     no_progress: bool,
+    /// Also evaluate every policy kind through the server on this environment and report the
+    /// return next to the per-step latency (pendulum: Pendulum-v1's dynamics in Rust; needs a
+    /// model trained on it, e.g. `srpo-train --dataset pendulum-medium.npz`).
+    #[arg(long, value_parser = ["pendulum"])]
+    eval: Option<String>,
+    /// Episodes per policy kind for --eval (seeds 1001, 1002, …).
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
     #[command(subcommand)]
     role: Option<Role>,
 }
@@ -210,7 +219,7 @@ fn serve_stream<S: Read + Write>(mut s: S, obs_len: usize, policy: Option<&Polic
     let mut req = vec![0u8; 24 + 4 * obs_len];
     let mut obs = vec![0f32; obs_len];
     let mut resp = [0u8; RESPONSE_BYTES];
-    let mut action = [0f32; ACT];
+    let mut action = vec![0f32; policy.map_or(ACT, Policy::act_dim)];
     loop {
         if s.read_exact(&mut req).is_err() {
             return Ok(()); // client closed
@@ -231,7 +240,7 @@ fn serve_stream<S: Read + Write>(mut s: S, obs_len: usize, policy: Option<&Polic
         }
         resp[..8].copy_from_slice(&req[8..16]);
         resp[16..24].copy_from_slice(&(t0.elapsed().as_nanos() as u64).to_le_bytes());
-        resp[28..32].copy_from_slice(&(ACT as u32).to_le_bytes());
+        resp[28..32].copy_from_slice(&(action.len() as u32).to_le_bytes());
         for (i, a) in action.iter().enumerate() {
             resp[32 + 4 * i..36 + 4 * i].copy_from_slice(&a.to_le_bytes());
         }
@@ -597,7 +606,118 @@ fn orchestrate(cli: &Cli) -> Result<()> {
     }
     bar.finish_and_clear();
     srpo_tests::procs::remove_shm_leftovers(&ctx.domain);
-    report(&rows, cli, &ctx.model)
+    let quality = match cli.eval.as_deref() {
+        Some(env) => evaluate(&mut ctx, &rows, cli, env)?,
+        None => Vec::new(),
+    };
+    report(&rows, &quality, cli, &ctx.model)
+}
+
+/// One policy kind's episodes through the server.
+struct Quality {
+    policy: PolicyKind,
+    env: String,
+    mean: f32,
+    std: f32,
+    episodes: usize,
+    /// Per-step client → server → client latency.
+    hist: Histogram<u64>,
+}
+
+/// Runs `--episodes` episodes of `env` for every policy kind measured, each action from a
+/// freshly started server in block mode (samplers on --sampler-threads).
+fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Quality>> {
+    use srpo_train::envs::pendulum;
+    let (s, a) = (ctx.model.policy.obs_dim(), ctx.model.policy.act_dim());
+    if (s, a) != (3, 1) {
+        bail!("--eval {env}: the model has obs {s} / act {a}; Pendulum-v1 has obs 3 / act 1");
+    }
+    let scale: f32 = match ctx.model.info.extra.get(srpo_train::run::ACTION_SCALE_KEY) {
+        Some(v) => v
+            .parse()
+            .map_err(|e| anyhow!("model metadata {}: {e}", srpo_train::run::ACTION_SCALE_KEY))?,
+        None => 1.0,
+    };
+    let mut kinds: Vec<PolicyKind> = Vec::new();
+    for r in rows {
+        if let Some(k) = r.variant.policy
+            && !kinds.contains(&k)
+        {
+            kinds.push(k);
+        }
+    }
+    let mut out = Vec::new();
+    for kind in kinds {
+        eprintln!(
+            "evaluating {} on {env}: {} episodes",
+            kind.name(),
+            cli.episodes
+        );
+        ctx.counter += 1;
+        let service = format!("bench/eval{}", ctx.counter);
+        let root = ctx.dir.path().join("iox");
+        std::fs::create_dir_all(&root)?;
+        let mut cmd = Command::new(&ctx.server_bin);
+        cmd.arg("--models")
+            .arg(&ctx.models)
+            .args([
+                "--service",
+                &service,
+                "--wait",
+                "block",
+                "--stats-secs",
+                "0",
+            ])
+            .args(["--policy", kind.name()])
+            .args(["--sampler-threads", &cli.sampler_threads.max(1).to_string()])
+            .args(["--domain", &ctx.domain])
+            .arg("--iox-root")
+            .arg(&root)
+            .env("RUST_LOG", "warn");
+        let child = spawn(cmd)?;
+        let opts = ClientOptions {
+            wait: WaitMode::Block,
+            connect_timeout: Duration::from_secs(10),
+            timeout: Duration::from_secs(5),
+            domain: Some(ctx.domain.clone()),
+            iox_root: Some(root.clone()),
+            ..ClientOptions::default()
+        };
+        let mut hist = new_hist();
+        let result = (|| -> Result<(f32, f32)> {
+            let mut c = PolicyClient::connect(&service, &opts)?;
+            let mut failure = None;
+            let (mean, std) = pendulum::evaluate(cli.episodes, 1001, |o| {
+                let mut act = [0f32; MAX_ACT];
+                let t = Instant::now();
+                match c.act_into(&o, &mut act) {
+                    Ok(_) => {
+                        hist.saturating_record(t.elapsed().as_nanos() as u64);
+                        act[0] * scale
+                    }
+                    Err(e) => {
+                        failure.get_or_insert(e);
+                        0.0
+                    }
+                }
+            });
+            match failure {
+                Some(e) => Err(anyhow!("{} on {env}: {e}", kind.name())),
+                None => Ok((mean, std)),
+            }
+        })();
+        stop(child);
+        let (mean, std) = result?;
+        out.push(Quality {
+            policy: kind,
+            env: env.to_string(),
+            mean,
+            std,
+            episodes: cli.episodes,
+            hist,
+        });
+    }
+    Ok(out)
 }
 
 fn spawn(mut cmd: Command) -> Result<Child> {
@@ -848,7 +968,7 @@ fn us(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1e3
 }
 
-fn report(rows: &[Row], cli: &Cli, model: &ModelFile) -> Result<()> {
+fn report(rows: &[Row], quality: &[Quality], cli: &Cli, model: &ModelFile) -> Result<()> {
     let rows: Vec<&Row> = rows.iter().filter(|r| !r.hist.is_empty()).collect();
     let mut md = String::new();
     let dims = format!(
@@ -889,6 +1009,27 @@ fn report(rows: &[Row], cli: &Cli, model: &ModelFile) -> Result<()> {
         }));
     }
     md.push_str(&ratios(&rows));
+    let mut quality_json = Vec::new();
+    if !quality.is_empty() {
+        md.push_str("\n| policy | environment | return (mean ± std) | episodes | end-to-end p50 µs per step | p99 µs |\n|---|---|---:|---:|---:|---:|\n");
+        for q in quality {
+            md.push_str(&format!(
+                "| {} | {} | {:.1} ± {:.1} | {} | {:.2} | {:.2} |\n",
+                q.policy.name(),
+                q.env,
+                q.mean,
+                q.std,
+                q.episodes,
+                us(&q.hist, 0.5),
+                us(&q.hist, 0.99)
+            ));
+            quality_json.push(serde_json::json!({
+                "policy": q.policy.name(), "env": q.env, "return_mean": q.mean,
+                "return_std": q.std, "episodes": q.episodes,
+                "latency_us": {"p50": us(&q.hist, 0.5), "p99": us(&q.hist, 0.99)},
+            }));
+        }
+    }
     md.push_str(&format!(
         "\n{} requests per SRPO/transport variant and round, {} per sampler variant, {} rounds, gap {} µs, pinned: {}, load average at the end: {}\n",
         cli.n,
@@ -909,6 +1050,12 @@ fn report(rows: &[Row], cli: &Cli, model: &ModelFile) -> Result<()> {
     write("report.md", &md)?;
     let json = serde_json::to_string_pretty(&json)?;
     write("report.json", &json)?;
+    if !quality_json.is_empty() {
+        write(
+            "quality.json",
+            &serde_json::to_string_pretty(&quality_json)?,
+        )?;
+    }
     if let Some(path) = &cli.json {
         std::fs::write(path, &json).with_context(|| format!("--json {}", path.display()))?;
     }
