@@ -82,6 +82,10 @@ enum Command {
     Unpin,
     /// Pin the version served before the current one.
     Rollback,
+    /// Prints the wire types' layout (size, alignment, field offsets) and protocol constants
+    /// as JSON, without connecting: what another language's mirror of the types must match
+    /// (the Python package's test compares its ctypes structures with it).
+    WireLayout,
     /// Client-side round-trip latency over N requests (zero observations).
     Ping {
         /// Requests to send.
@@ -104,7 +108,56 @@ fn main() -> ExitCode {
     }
 }
 
+/// Size, alignment and field offsets of the `#[repr(C)]` wire types, and the constants.
+fn wire_layout() -> serde_json::Value {
+    use srpo_wire::{PolicyResponse, RequestHeader};
+    use std::mem::{align_of, offset_of, size_of};
+    serde_json::json!({
+        "protocol_version": srpo_wire::PROTOCOL_VERSION,
+        "max_act": srpo_wire::MAX_ACT,
+        "max_obs": srpo_wire::MAX_OBS,
+        "attributes": {
+            "obs_dim": srpo_wire::attr::OBS_DIM,
+            "act_dim": srpo_wire::attr::ACT_DIM,
+            "protocol": srpo_wire::attr::PROTOCOL,
+        },
+        "statuses": srpo_wire::Status::ALL.iter().map(|s| (s.name(), *s as u32)).collect::<std::collections::BTreeMap<_, _>>(),
+        "service_suffixes": {
+            "wake_server": srpo_wire::ServiceNames::new("").wake_server,
+            "wake_clients": srpo_wire::ServiceNames::new("").wake_clients,
+        },
+        "types": {
+            "RequestHeader": {
+                "size": size_of::<RequestHeader>(),
+                "align": align_of::<RequestHeader>(),
+                "fields": {
+                    "protocol": offset_of!(RequestHeader, protocol),
+                    "flags": offset_of!(RequestHeader, flags),
+                    "seq": offset_of!(RequestHeader, seq),
+                    "deadline_unix_ns": offset_of!(RequestHeader, deadline_unix_ns),
+                },
+            },
+            "PolicyResponse": {
+                "size": size_of::<PolicyResponse>(),
+                "align": align_of::<PolicyResponse>(),
+                "fields": {
+                    "seq": offset_of!(PolicyResponse, seq),
+                    "model_version": offset_of!(PolicyResponse, model_version),
+                    "compute_ns": offset_of!(PolicyResponse, compute_ns),
+                    "status": offset_of!(PolicyResponse, status),
+                    "act_len": offset_of!(PolicyResponse, act_len),
+                    "action": offset_of!(PolicyResponse, action),
+                },
+            },
+        },
+    })
+}
+
 fn run(cli: Cli) -> Result<()> {
+    if matches!(cli.command, Command::WireLayout) {
+        println!("{}", serde_json::to_string_pretty(&wire_layout())?);
+        return Ok(());
+    }
     let opts = ClientOptions {
         timeout: Duration::from_millis(cli.timeout_ms),
         connect_timeout: Duration::from_millis(cli.connect_timeout_ms),
@@ -169,6 +222,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Unpin => print_versions(&client.control(ControlOp::Unpin, 0)?, false),
         Command::Rollback => print_versions(&client.control(ControlOp::Rollback, 0)?, false),
+        Command::WireLayout => unreachable!("answered before connecting"),
         Command::Ping { count, json } => {
             let obs = vec![0.0f32; client.obs_dim()];
             let mut action = vec![0.0f32; client.act_dim()];

@@ -3,9 +3,9 @@
 //! A diffusion sampler evaluates the same frozen weights on 32–64 candidates, tens of times per
 //! action. A general GEMM packs its operands on every call; for these shapes packing the
 //! weights cost a third of the time (measured with perf on the 1024×256 × 256×32 product).
-//! Here the weights are packed once into panels of [`MR`] output rows, contiguous along the
-//! input, and each call streams them once: for every panel, tiles of up to [`NR`] candidates
-//! accumulate `MR × NR` outputs in registers over the whole input, starting from the bias.
+//! Here the weights are packed once into panels of 16 output rows, contiguous along the
+//! input, and each call streams them once: for every panel, tiles of up to 6 candidates
+//! accumulate 16 × 6 outputs in registers over the whole input, starting from the bias.
 //! An AVX2+FMA kernel is chosen at run time when the CPU has it; the portable loop gives the
 //! same results up to summation rounding.
 

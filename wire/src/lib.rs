@@ -115,6 +115,16 @@ pub enum Status {
 }
 
 impl Status {
+    /// Every status a server sends.
+    pub const ALL: [Status; 6] = [
+        Status::Ok,
+        Status::BadProtocol,
+        Status::WrongObsLen,
+        Status::NonFinite,
+        Status::DeadlineExpired,
+        Status::Internal,
+    ];
+
     /// Decodes a wire value.
     pub fn from_u32(v: u32) -> Status {
         match v {
@@ -487,14 +497,7 @@ mod tests {
 
     #[test]
     fn status_codes_round_trip() {
-        for s in [
-            Status::Ok,
-            Status::BadProtocol,
-            Status::WrongObsLen,
-            Status::NonFinite,
-            Status::DeadlineExpired,
-            Status::Internal,
-        ] {
+        for s in Status::ALL {
             assert_eq!(Status::from_u32(s as u32), s);
         }
         assert_eq!(Status::from_u32(77), Status::Unknown);
