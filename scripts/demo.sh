@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# The main job end to end on the bundled hopper policy: import it into a versioned model file,
-# serve it over iceoryx2 shared memory, drive it with the 1 kHz example controller (blocking,
-# then spinning), and print the action latency percentiles.
+# The main job end to end on built-in data, nothing to download: train an SRPO policy
+# (tiny preset) on the built-in Pendulum-v1 dataset, serve the newest model version over
+# iceoryx2 shared memory, evaluate it through the server — in gymnasium with srpo-eval when the
+# Python client and gymnasium are installed (scripts/test.sh installs them into .venv), else on
+# the Rust port of Pendulum-v1 — and print the return and the latency percentiles.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-cargo build --release --quiet -p srpo-model-cli -p srpo-server -p srpo-client-cli -p srpo-example-controller
+cargo build --release --quiet -p srpo-train -p srpo-server -p srpo-client-cli -p srpo-benches
 bin=target/release
 work=$(mktemp -d)
 domain="demo$$"
@@ -18,18 +20,31 @@ cleanup() {
 }
 trap cleanup EXIT
 
-echo "== 1. import the bundled PyTorch policy (torch.save format) into a versioned model file"
-"$bin/srpo-model" import testdata/srpo-hopper/policy_hopper_seed0.pth --out "$work/models" --dataset "hopper fixture"
+echo "== 1. train SRPO (behaviour model, IQL critic, policy; --preset tiny) on the built-in Pendulum-v1 data"
+"$bin/srpo-train" --builtin pendulum-medium --preset tiny --out "$work/models" --no-progress
+model=$(ls "$work"/models/model-v*.safetensors | sort | tail -1)
 
-for wait in block spin; do
-    echo
-    echo "== 2. serve it (--wait $wait) and drive it with a 1 kHz controller for 2 s"
-    "$bin/srpo-server" --models "$work/models" --service demo --wait "$wait" --domain "$domain" \
-        --iox-root "$work/iox" --stats-secs 0 2>"$work/server-$wait.log" &
-    server_pid=$!
-    "$bin/srpo-controller" --service demo --wait "$wait" --rate-hz 1000 --ticks 2000 \
-        --domain "$domain" --iox-root "$work/iox"
-    echo "-- back-to-back round trips, client side:"
-    "$bin/srpo-client" --service demo --wait "$wait" --domain "$domain" --iox-root "$work/iox" ping -n 20000
-    kill -TERM "$server_pid"; wait "$server_pid" || true; server_pid=""
-done
+echo
+echo "== 2. serve the newest version ($(basename "$model"))"
+"$bin/srpo-server" --models "$work/models" --service demo --wait block --domain "$domain" \
+    --iox-root "$work/iox" --stats-secs 0 2>"$work/server.log" &
+server_pid=$!
+
+python=${SRPO_PYTHON:-.venv/bin/python}
+echo
+if [ -x "$python" ] && "$python" -c 'import srpo_client, gymnasium' 2>/dev/null; then
+    echo "== 3. evaluate through the server: 10 gymnasium Pendulum-v1 episodes, every action from srpo-server"
+    for wait in block spin; do
+        "$python" -m srpo_client.eval --service demo --env Pendulum-v1 --episodes 10 --wait "$wait" \
+            --domain "$domain" --iox-root "$work/iox"
+    done
+else
+    echo "== 3. evaluate through a server: 10 episodes of the Rust Pendulum-v1 (no gymnasium here:"
+    echo "      bash scripts/test.sh installs it into .venv)"
+    "$bin/srpo-bench" --model "$model" --policies srpo --eval pendulum --episodes 10 --sizes '' \
+        --rounds 1 --n 2000 --out "$work/bench" --no-progress 2>/dev/null | sed -n '/^| policy | environment/,/^$/p'
+fi
+
+echo
+echo "== 4. back-to-back round trips from a Rust client (block mode):"
+"$bin/srpo-client" --service demo --wait block --domain "$domain" --iox-root "$work/iox" ping -n 20000

@@ -21,6 +21,7 @@ use srpo_train::TrainError;
 use srpo_train::config::{Preset, TrainConfig, beta_for_task};
 use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Dataset, RewardScale};
+use srpo_train::envs::pendulum;
 use srpo_train::run::{RunOptions, StageSel, train};
 use srpo_train::stages::policy::Weighting;
 
@@ -40,13 +41,25 @@ use srpo_train::stages::policy::Weighting;
 /// already there; stages/{behavior,critic}.safetensors (finished stages, reused by later runs
 /// on the same data: a β sweep trains only the policy); stages/*.resume.safetensors (snapshots,
 /// also written on Ctrl-C; continue with --resume); train/*.csv and train/*.png (losses).
+/// Datasets generated in Rust.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Builtin {
+    /// Pendulum-v1, 150 episodes, half noisy expert, half random actions.
+    PendulumMedium,
+}
+
 #[derive(Debug, Parser)]
 #[command(name = "srpo-train", version, about, long_about)]
 struct Cli {
     /// Dataset in D4RL layout (.npz, or .hdf5/.h5 as D4RL ships them): observations, actions,
     /// rewards, terminals, timeouts (next_observations is not needed).
-    #[arg(long, required_unless_present = "bandit", conflicts_with = "bandit")]
+    #[arg(long, required_unless_present_any = ["bandit", "builtin"], conflicts_with_all = ["bandit", "builtin"])]
     dataset: Option<PathBuf>,
+    /// Generate a dataset in Rust instead of reading one: pendulum-medium is 150 episodes of
+    /// Pendulum-v1 (gymnasium's dynamics and reward), half from a noisy expert, half random
+    /// actions (the README's demo trains on it; nothing to download).
+    #[arg(long, value_enum, conflicts_with = "bandit")]
+    builtin: Option<Builtin>,
     /// Generate a 2D bandit task instead of reading a dataset (SRPO's toy setting).
     #[arg(long, value_enum)]
     bandit: Option<Bandit>,
@@ -170,15 +183,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             .build_global()
             .context("starting the worker threads")?;
     }
-    let task = match (&cli.task, &cli.dataset, cli.bandit) {
-        (Some(t), _, _) => t.clone(),
-        (None, Some(p), _) => p
+    let task = match (&cli.task, &cli.dataset, cli.bandit, cli.builtin) {
+        (Some(t), ..) => t.clone(),
+        (None, Some(p), ..) => p
             .file_stem()
             .and_then(|s| s.to_str())
             .unwrap_or("dataset")
             .to_string(),
-        (None, None, Some(b)) => format!("bandit-{}", b.name()),
-        (None, None, None) => bail!("give --dataset FILE or --bandit NAME"),
+        (None, None, Some(b), _) => format!("bandit-{}", b.name()),
+        (None, None, None, Some(Builtin::PendulumMedium)) => "pendulum-medium".to_string(),
+        (None, None, None, None) => bail!("give --dataset FILE, --builtin NAME or --bandit NAME"),
     };
     let mut cfg = TrainConfig::for_task(&task, cli.preset, cli.seed);
     let p = &mut cfg.preset;
@@ -220,17 +234,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         cfg.expectile = t;
     }
-    let data = match (&cli.dataset, cli.bandit) {
-        (Some(path), _) => {
+    let data = match (&cli.dataset, cli.bandit, cli.builtin) {
+        (Some(path), ..) => {
             let scale = cli.reward_scale.unwrap_or(cfg.reward_scale);
             cfg.reward_scale = scale;
             Dataset::load(path, scale, cli.action_scale)?
         }
-        (None, Some(b)) => {
+        (None, Some(b), _) => {
             cfg.reward_scale = RewardScale::None;
             b.dataset(cli.bandit_samples.max(2), &mut Rng::new(cli.seed))
         }
-        (None, None) => bail!("give --dataset FILE or --bandit NAME"),
+        (None, None, Some(Builtin::PendulumMedium)) => {
+            let scale = cli.reward_scale.unwrap_or(cfg.reward_scale);
+            cfg.reward_scale = scale;
+            // the dataset's own seed, so the data stay the same whatever --seed trains with
+            let (arrays, _) = pendulum::dataset(150, &mut Rng::new(11), pendulum::medium_action);
+            Dataset::from_arrays(
+                std::path::Path::new("builtin:pendulum-medium"),
+                &arrays,
+                scale,
+                cli.action_scale,
+            )?
+        }
+        (None, None, None) => bail!("give --dataset FILE, --builtin NAME or --bandit NAME"),
     };
     eprintln!(
         "srpo-train: {} — {} transitions, obs {} act {}, reward scale {:?} (×{:.4}), action scale {}; β {}, τ {}, preset {:?}",

@@ -1,0 +1,39 @@
+"""The ctypes mirrors match the Rust wire types byte for byte (sizes, alignments, offsets)
+and the constants, as `srpo-client wire-layout` reports them. (Type names are checked by
+iceoryx2 itself when a client opens the service: test_client.py opens real services.)"""
+
+import ctypes
+import json
+import subprocess
+
+from conftest import binary
+from srpo_client import wire
+
+
+def rust_layout():
+    out = subprocess.run([str(binary("srpo-client")), "wire-layout"], check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out)
+
+
+def test_ctypes_mirrors_have_the_rust_layout():
+    layout = rust_layout()
+    for name, cls in [("RequestHeader", wire.RequestHeader), ("PolicyResponse", wire.PolicyResponse)]:
+        rust = layout["types"][name]
+        assert ctypes.sizeof(cls) == rust["size"], name
+        assert ctypes.alignment(cls) == rust["align"], name
+        fields = {f: getattr(cls, f).offset for f, _ in cls._fields_}
+        assert fields == rust["fields"], name
+
+
+def test_constants_and_status_codes_match():
+    layout = rust_layout()
+    assert wire.PROTOCOL_VERSION == layout["protocol_version"]
+    assert wire.MAX_ACT == layout["max_act"]
+    assert wire.MAX_OBS == layout["max_obs"]
+    assert (wire.ATTR_OBS_DIM, wire.ATTR_ACT_DIM, wire.ATTR_PROTOCOL) == (
+        layout["attributes"]["obs_dim"], layout["attributes"]["act_dim"], layout["attributes"]["protocol"])
+    assert {v: k for k, v in wire.Status.NAMES.items()} == layout["statuses"]
+    names = wire.service_names("")
+    assert names["wake_server"] == layout["service_suffixes"]["wake_server"]
+    assert names["wake_clients"] == layout["service_suffixes"]["wake_clients"]

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The whole test suite: the Rust workspace, then the Python client (client/python) against
+# real srpo-server processes. Python packages go into a venv (.venv, or $SRPO_VENV): the
+# client itself, the official iceoryx2 wheel (==0.10.0, the Rust crates' version),
+# gymnasium[mujoco] and pytest.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+cargo test --workspace
+
+echo "== Python client"
+cargo build --workspace --bins --quiet   # the binaries the Python tests start
+venv=${SRPO_VENV:-.venv}
+if ! python3 -m venv --help >/dev/null 2>&1; then
+    apt-get install -y --no-install-recommends python3-venv
+fi
+[ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+"$venv/bin/pip" install --quiet ./client/python "gymnasium[mujoco]" pytest
+SRPO_REQUIRE_GYM=1 SRPO_BIN_DIR="$PWD/target/debug" "$venv/bin/python" -m pytest -q client/python/tests
