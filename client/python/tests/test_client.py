@@ -62,3 +62,17 @@ def test_no_server_is_a_clean_server_gone_and_a_dead_one_too(server, iox):
             c.act(np.zeros(11))
     c.close()
     c.close()  # idempotent
+
+
+def test_srpo_ping_reports_percentiles(server):
+    import json
+    import subprocess
+    import sys
+
+    s = server()
+    run = subprocess.run([sys.executable, "-m", "srpo_client.ping", "--service", s.service, "-n", "500",
+                          "--json", "--domain", s.domain, "--iox-root", s.root],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    r = json.loads(run.stdout)
+    assert r["n"] == 500 and 0 < r["p50_us"] <= r["p99_us"] <= r["p999_us"]
