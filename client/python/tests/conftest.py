@@ -35,6 +35,14 @@ class Server:
                "--domain", domain, "--iox-root", self.root, "--stats-secs", "0",
                "--cleanup-ms", "100", *extra]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(log, "w"))
+        try:
+            self._wait_until_up(log)
+        except BaseException:
+            # a server that never came up is not left running behind a failed test
+            self.stop()
+            raise
+
+    def _wait_until_up(self, log):
         deadline = time.monotonic() + 20
         while True:
             if self.proc.poll() is not None:
@@ -44,7 +52,6 @@ class Server:
                     return
             except srpo_client.ServerGone:
                 if time.monotonic() > deadline:
-                    self.stop()
                     pytest.fail(f"srpo-server did not come up:\n{pathlib.Path(log).read_text()}")
 
     def client(self, **kw):
