@@ -203,7 +203,7 @@ class PolicyClient:
         if r.status != Status.OK:
             cls = _REJECTED.get(r.status, errors.Rejected)
             raise cls(r.status, Status.name(r.status))
-        return np.ctypeslib.as_array(r.action)[: r.act_len].copy(), int(r.model_version)
+        return np.frombuffer(r.action, dtype=np.float32, count=r.act_len).copy(), int(r.model_version)
 
     def _server_check(self) -> errors.ClientError:
         self._node.try_cleanup_dead_nodes()
