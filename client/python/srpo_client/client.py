@@ -161,6 +161,8 @@ class PolicyClient:
         return self._request(np.ascontiguousarray(obs, dtype=np.float32).reshape(-1), protocol, 0)
 
     def _request(self, o: np.ndarray, protocol: int, deadline_unix_ns: int):
+        if self._node is None:
+            raise errors.ClientError("the client is closed")
         if self._client is None:
             self._open(None)
         self._seq += 1
@@ -206,7 +208,8 @@ class PolicyClient:
         return np.frombuffer(r.action, dtype=np.float32, count=r.act_len).copy(), int(r.model_version)
 
     def _server_check(self) -> errors.ClientError:
-        self._node.try_cleanup_dead_nodes()
+        if self._node is not None:
+            self._node.try_cleanup_dead_nodes()
         if self._svc is not None and self._svc.dynamic_config.number_of_servers > 0:
             return errors.Timeout(f"no answer within {self.timeout} s")
         self._release_ports()
@@ -223,15 +226,11 @@ class PolicyClient:
         self._svc = self._client = self._notifier = self._listener = None
 
     def close(self):
-        """Releases the ports and the node (idempotent)."""
+        """Releases the ports, then the node (idempotent)."""
         self._release_ports()
-        node = getattr(self, "_node", None)
-        if node is not None:
-            try:
-                node.delete()
-            except Exception:  # noqa: BLE001
-                pass
-            self._node = None
+        # the node has no explicit delete in the Python binding: dropping the last reference
+        # after the ports releases it
+        self._node = None
 
     def __enter__(self):
         return self

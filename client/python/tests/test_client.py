@@ -62,6 +62,8 @@ def test_no_server_is_a_clean_server_gone_and_a_dead_one_too(server, iox):
             c.act(np.zeros(11))
     c.close()
     c.close()  # idempotent
+    with pytest.raises(srpo_client.ClientError, match="closed"):
+        c.act(np.zeros(11))
 
 
 def test_srpo_ping_reports_percentiles(server):

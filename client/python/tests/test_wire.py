@@ -37,3 +37,38 @@ def test_constants_and_status_codes_match():
     names = wire.service_names("")
     assert names["wake_server"] == layout["service_suffixes"]["wake_server"]
     assert names["wake_clients"] == layout["service_suffixes"]["wake_clients"]
+
+
+def test_type_names_are_the_rust_ones(server):
+    # iceoryx2 compares type name, size and alignment when a port opens a service: the real
+    # mirrors open the Rust server's service, a mirror with another name is refused
+    import iceoryx2 as iox2
+
+    from srpo_client.client import iceoryx_config
+
+    s = server()
+    node = (iox2.NodeBuilder.new().config(iceoryx_config(s.domain, s.root))
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled).create(iox2.ServiceType.Ipc))
+
+    def open_with(header, response):
+        return (node.service_builder(iox2.ServiceName.new(s.service))
+                .request_response(iox2.Slice[ctypes.c_float], response).request_header(header).open())
+
+    class OldHeader(wire.RequestHeader):
+        @staticmethod
+        def type_name() -> str:
+            return "srpo.RequestHeader.v0"
+
+    class OldResponse(wire.PolicyResponse):
+        @staticmethod
+        def type_name() -> str:
+            return "srpo.PolicyResponse.v0"
+
+    open_with(wire.RequestHeader, wire.PolicyResponse)
+    for header, response in [(OldHeader, wire.PolicyResponse), (wire.RequestHeader, OldResponse)]:
+        try:
+            open_with(header, response)
+        except iox2.RequestResponseOpenError as e:
+            assert "Incompatible" in repr(e), repr(e)
+        else:
+            raise AssertionError(f"{header.type_name()} / {response.type_name()} opened the service")
