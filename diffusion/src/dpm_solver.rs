@@ -144,39 +144,31 @@ fn interval(vp: &VpSchedule, s: f64, t: f64, order: usize) -> Interval {
     let at = |u: f64| (vp.log_alpha(u) - vp.log_alpha(s)).exp();
     let sigma = |u: f64| vp.sigma(u);
     let mid = |r: f64| vp.time_for_lambda(ls + r * h);
-    let f = |v: f64| v as f32;
+    let f32s = |c: &[f64]| c.iter().map(|v| *v as f32).collect::<Vec<f32>>();
+    // an evaluation at time u of (α_u/α_s)·x + Σ c_i ε_i (at u = s: x itself)
+    let eval = |u: f64, c: &[f64]| Eval {
+        t: u as f32,
+        a: at(u) as f32,
+        c: f32s(c),
+    };
+    // the interval's result (α_t/α_s)·x + Σ c_i ε_i
+    let to_t = |evals: Vec<Eval>, c: &[f64]| Interval {
+        evals,
+        a: at(t) as f32,
+        c: f32s(c),
+    };
     let phi_1 = h.exp_m1();
     match order {
-        1 => Interval {
-            evals: vec![Eval {
-                t: f(s),
-                a: 1.0,
-                c: vec![],
-            }],
-            a: f(at(t)),
-            c: vec![f(-sigma(t) * phi_1)],
-        },
+        1 => to_t(vec![eval(s, &[])], &[-sigma(t) * phi_1]),
         2 => {
             let r1 = 0.5;
             let s1 = mid(r1);
             // x_t = a x − σ_t φ1 ε_s − σ_t/(2 r1) φ1 (ε_s1 − ε_s)
             let k = sigma(t) * phi_1 / (2.0 * r1);
-            Interval {
-                evals: vec![
-                    Eval {
-                        t: f(s),
-                        a: 1.0,
-                        c: vec![],
-                    },
-                    Eval {
-                        t: f(s1),
-                        a: f(at(s1)),
-                        c: vec![f(-sigma(s1) * (r1 * h).exp_m1())],
-                    },
-                ],
-                a: f(at(t)),
-                c: vec![f(-sigma(t) * phi_1 + k), f(-k)],
-            }
+            to_t(
+                vec![eval(s, &[]), eval(s1, &[-sigma(s1) * (r1 * h).exp_m1()])],
+                &[-sigma(t) * phi_1 + k, -k],
+            )
         }
         _ => {
             let (r1, r2) = (1.0 / 3.0, 2.0 / 3.0);
@@ -189,27 +181,14 @@ fn interval(vp: &VpSchedule, s: f64, t: f64, order: usize) -> Interval {
             let k2 = r2 / r1 * sigma(s2) * phi_22;
             // x_t = a x − σ_t φ1 ε_s − (1/r2) σ_t φ2 (ε_s2 − ε_s)
             let kt = sigma(t) * phi_2 / r2;
-            Interval {
-                evals: vec![
-                    Eval {
-                        t: f(s),
-                        a: 1.0,
-                        c: vec![],
-                    },
-                    Eval {
-                        t: f(s1),
-                        a: f(at(s1)),
-                        c: vec![f(-sigma(s1) * phi_11)],
-                    },
-                    Eval {
-                        t: f(s2),
-                        a: f(at(s2)),
-                        c: vec![f(-sigma(s2) * phi_12 + k2), f(-k2)],
-                    },
+            to_t(
+                vec![
+                    eval(s, &[]),
+                    eval(s1, &[-sigma(s1) * phi_11]),
+                    eval(s2, &[-sigma(s2) * phi_12 + k2, -k2]),
                 ],
-                a: f(at(t)),
-                c: vec![f(-sigma(t) * phi_1 + kt), 0.0, f(-kt)],
-            }
+                &[-sigma(t) * phi_1 + kt, 0.0, -kt],
+            )
         }
     }
 }
