@@ -418,6 +418,56 @@ struct Ctx {
     counter: u32,
 }
 
+impl Ctx {
+    /// A fresh service name and the (shared) iceoryx2 root for the next server.
+    fn next_service(&mut self, tag: &str) -> Result<(String, PathBuf)> {
+        self.counter += 1;
+        let root = self.dir.path().join("iox");
+        std::fs::create_dir_all(&root)?;
+        Ok((format!("bench/{tag}{}", self.counter), root))
+    }
+
+    /// `srpo-server` serving the benchmark's model as `kind` on `service`.
+    fn server(
+        &self,
+        service: &str,
+        root: &Path,
+        wait: &str,
+        kind: PolicyKind,
+        threads: usize,
+    ) -> Command {
+        let mut cmd = Command::new(&self.server_bin);
+        cmd.arg("--models")
+            .arg(&self.models)
+            .args(["--service", service, "--wait", wait, "--stats-secs", "0"])
+            .args(["--policy", kind.name()])
+            .args(["--sampler-threads", &threads.max(1).to_string()]);
+        self.iox_args(&mut cmd, root);
+        cmd
+    }
+
+    /// The domain and root every process of this run shares, and quiet logs.
+    fn iox_args(&self, cmd: &mut Command, root: &Path) {
+        cmd.args(["--domain", &self.domain])
+            .arg("--iox-root")
+            .arg(root)
+            .env("RUST_LOG", "warn");
+    }
+
+    /// Client options for a server of this run.
+    fn client_options(&self, root: &Path, wait: WaitMode, block_spin: Duration) -> ClientOptions {
+        ClientOptions {
+            wait,
+            block_spin,
+            connect_timeout: Duration::from_secs(10),
+            timeout: Duration::from_secs(5),
+            domain: Some(self.domain.clone()),
+            iox_root: Some(root.to_path_buf()),
+            ..ClientOptions::default()
+        }
+    }
+}
+
 fn new_hist() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("constant histogram bounds")
 }
@@ -653,36 +703,9 @@ fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Qua
             kind.name(),
             cli.episodes
         );
-        ctx.counter += 1;
-        let service = format!("bench/eval{}", ctx.counter);
-        let root = ctx.dir.path().join("iox");
-        std::fs::create_dir_all(&root)?;
-        let mut cmd = Command::new(&ctx.server_bin);
-        cmd.arg("--models")
-            .arg(&ctx.models)
-            .args([
-                "--service",
-                &service,
-                "--wait",
-                "block",
-                "--stats-secs",
-                "0",
-            ])
-            .args(["--policy", kind.name()])
-            .args(["--sampler-threads", &cli.sampler_threads.max(1).to_string()])
-            .args(["--domain", &ctx.domain])
-            .arg("--iox-root")
-            .arg(&root)
-            .env("RUST_LOG", "warn");
-        let child = spawn(cmd)?;
-        let opts = ClientOptions {
-            wait: WaitMode::Block,
-            connect_timeout: Duration::from_secs(10),
-            timeout: Duration::from_secs(5),
-            domain: Some(ctx.domain.clone()),
-            iox_root: Some(root.clone()),
-            ..ClientOptions::default()
-        };
+        let (service, root) = ctx.next_service("eval")?;
+        let child = spawn(ctx.server(&service, &root, "block", kind, cli.sampler_threads))?;
+        let opts = ctx.client_options(&root, WaitMode::Block, ClientOptions::default().block_spin);
         let mut hist = new_hist();
         let result = (|| -> Result<(f32, f32)> {
             let mut c = PolicyClient::connect(&service, &opts)?;
@@ -752,10 +775,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
     if v.transport == Transport::InProcess {
         return measure_forward(ctx, v, n, warm, gap);
     }
-    ctx.counter += 1;
-    let service = format!("bench/{}", ctx.counter);
-    let root = ctx.dir.path().join("iox");
-    std::fs::create_dir_all(&root)?;
+    let (service, root) = ctx.next_service("")?;
     let pin_args: Vec<String> = if ctx.pin {
         vec!["--pin".into(), "1".into()]
     } else {
@@ -772,19 +792,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
         Transport::IoxSpin | Transport::IoxBlock => {
             let mut cmd;
             if let Some(kind) = v.policy {
-                cmd = Command::new(&ctx.server_bin);
-                cmd.arg("--models").arg(&ctx.models).args([
-                    "--service",
-                    &service,
-                    "--wait",
-                    wait,
-                    "--stats-secs",
-                    "0",
-                    "--policy",
-                    kind.name(),
-                    "--sampler-threads",
-                    &v.threads.to_string(),
-                ]);
+                cmd = ctx.server(&service, &root, wait, kind, v.threads);
                 let spin = if v.adaptive {
                     cli.server_block_spin_us
                 } else {
@@ -808,29 +816,20 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                     &service,
                 ]);
                 cmd.args(&pin_args);
+                ctx.iox_args(&mut cmd, &root);
             }
-            cmd.args(["--domain", &ctx.domain])
-                .arg("--iox-root")
-                .arg(&root);
-            cmd.env("RUST_LOG", "warn");
             let child = spawn(cmd)?;
-            let opts = ClientOptions {
-                wait: if wait == "spin" {
-                    WaitMode::Spin
-                } else {
-                    WaitMode::Block
-                },
-                block_spin: if v.adaptive {
-                    Duration::from_micros(cli.client_block_spin_us)
-                } else {
-                    Duration::ZERO
-                },
-                connect_timeout: Duration::from_secs(10),
-                timeout: Duration::from_secs(5),
-                domain: Some(ctx.domain.clone()),
-                iox_root: Some(root.clone()),
-                ..ClientOptions::default()
+            let block_spin = if v.adaptive {
+                Duration::from_micros(cli.client_block_spin_us)
+            } else {
+                Duration::ZERO
             };
+            let mode = if wait == "spin" {
+                WaitMode::Spin
+            } else {
+                WaitMode::Block
+            };
+            let opts = ctx.client_options(&root, mode, block_spin);
             let result = (|| -> Result<()> {
                 let mut c = PolicyClient::connect(&service, &opts)?;
                 let mut out = [0f32; MAX_ACT];
