@@ -138,11 +138,17 @@ fn dims_of(m: &ModelFile) -> (usize, usize) {
     (m.policy.obs_dim(), m.policy.act_dim())
 }
 
-fn unservable(version: u64, why: &str) -> Rejection {
-    Rejection {
-        version: Some(version),
-        kind: "components",
-        reason: why.to_string(),
+/// Reads and validates a file, and checks `actor` can serve it (a sampler needs the
+/// behaviour model and critic); dims are checked by the caller.
+fn read_servable(path: &Path, actor: &ActorConfig) -> Result<ModelFile, Rejection> {
+    let m = ModelFile::read(path).map_err(|e| rejection_of(&e))?;
+    match actor.unservable(&m) {
+        Some(why) => Err(Rejection {
+            version: Some(m.info.model_version),
+            kind: "components",
+            reason: why.to_string(),
+        }),
+        None => Ok(m),
     }
 }
 
@@ -209,12 +215,7 @@ impl Registry {
             let Some(fp) = fingerprint(&path) else {
                 continue;
             };
-            let outcome = match ModelFile::read(&path)
-                .map_err(|e| rejection_of(&e))
-                .and_then(|m| match actor.unservable(&m) {
-                    Some(why) => Err(unservable(m.info.model_version, why)),
-                    None => Ok(m),
-                }) {
+            let outcome = match read_servable(&path, &actor) {
                 Ok(m) => {
                     let outcome = Outcome::Valid {
                         version: m.info.model_version,
@@ -400,10 +401,7 @@ impl Registry {
 
     /// Reads a file and checks it fits the service.
     fn examine(&self, path: &Path) -> Result<ModelFile, Rejection> {
-        let m = ModelFile::read(path).map_err(|e| rejection_of(&e))?;
-        if let Some(why) = self.actor.unservable(&m) {
-            return Err(unservable(m.info.model_version, why));
-        }
+        let m = read_servable(path, &self.actor)?;
         let service = (self.obs_dim, self.act_dim);
         if dims_of(&m) != service {
             return Err(dims_rejection(m.info.model_version, dims_of(&m), service));
