@@ -56,6 +56,21 @@ impl ModelFile {
     /// anything is read.
     pub fn read_with_limits(path: impl AsRef<Path>, limits: &Limits) -> Result<Self, FormatError> {
         let path = path.as_ref();
+        let file = std::fs::File::open(path).map_err(|error| FormatError::Io {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        Self::read_open_file(file, path, limits)
+    }
+
+    /// Reads and validates a file the caller has opened (after its own checks on the open
+    /// handle, e.g. owner and mode: checking the handle, not the path, leaves no window for a
+    /// swap); `path` names it in errors.
+    pub fn read_open_file(
+        file: std::fs::File,
+        path: &Path,
+        limits: &Limits,
+    ) -> Result<Self, FormatError> {
         let io = |error| FormatError::Io {
             path: path.to_path_buf(),
             error,
@@ -64,7 +79,6 @@ impl ModelFile {
             path: path.to_path_buf(),
             error,
         };
-        let file = std::fs::File::open(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
         if len > limits.max_file_bytes {
             return Err(invalid(ParseError::FileTooLarge {

@@ -2,7 +2,8 @@
 //! iceoryx2 request-response until SIGINT/SIGTERM (or a stop flag), so tests and embedders
 //! start the real server in-process or as a child.
 //!
-//! Layout: [`actor`] is what computes an answer (SRPO's policy or a diffusion sampler);
+//! Layout: [`access`] decides which files of the model directory may be read at all (owner,
+//! mode, no path outside the directory); [`actor`] is what computes an answer (SRPO's policy or a diffusion sampler);
 //! [`registry`] holds the served model (behind an `ArcSwap`, so a reload is one
 //! pointer swap and in-flight requests finish on the version they started with) and every
 //! version of the model directory, with the operator's pin; [`reload`] is the watcher thread
@@ -12,6 +13,7 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod access;
 pub mod actor;
 pub mod registry;
 pub mod reload;
@@ -58,6 +60,8 @@ pub struct Config {
     pub iox_root: Option<PathBuf>,
     /// What to compute from the model file (SRPO's policy or a diffusion sampler) and how.
     pub actor: ActorConfig,
+    /// Read model files of other users and world-writable ones too (see [`access`]).
+    pub allow_foreign_files: bool,
 }
 
 impl Config {
@@ -76,6 +80,7 @@ impl Config {
             domain: None,
             iox_root: None,
             actor: ActorConfig::default(),
+            allow_foreign_files: false,
         }
     }
 }

@@ -15,7 +15,8 @@ use srpo_server::{ActorConfig, Config, PolicyKind, WaitMode};
 /// iceoryx2 service --service until SIGINT or SIGTERM. New versions written into --models
 /// (atomically, e.g. by `srpo-model import` or `srpo-train`) are validated off the request
 /// path and swapped in without dropping a request; invalid files, files of other dims, hidden
-/// and temp files are never served. `srpo-client versions|pin|unpin|rollback` control it. Invalid requests (wrong length, NaN,
+/// and temp files are never served, nor files owned by
+/// another user, writable by everyone, or reached through a link out of --models. `srpo-client versions|pin|unpin|rollback` control it. Invalid requests (wrong length, NaN,
 /// unknown protocol, expired deadline) get an error status; the server never stops on bad
 /// input. Logs go to stderr (RUST_LOG=debug shows every rejected request).
 ///
@@ -79,6 +80,11 @@ struct Args {
     /// Samplers: seed of the sampling noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Also read model files owned by other users or writable by everyone. By default they are
+    /// refused (a model file decides every action the robot takes); links must point inside
+    /// --models either way.
+    #[arg(long)]
+    allow_foreign_files: bool,
     /// iceoryx2 domain: only clients with the same domain see this server.
     #[arg(long, env = "SRPO_DOMAIN")]
     domain: Option<String>,
@@ -107,6 +113,7 @@ fn main() -> ExitCode {
         cleanup_interval: Duration::from_millis(args.cleanup_ms.max(1)),
         reload_poll: (args.poll_ms > 0).then(|| Duration::from_millis(args.poll_ms)),
         stats_interval: (args.stats_secs > 0).then(|| Duration::from_secs(args.stats_secs)),
+        allow_foreign_files: args.allow_foreign_files,
         domain: args.domain,
         iox_root: args.iox_root,
         actor: ActorConfig {

@@ -14,6 +14,7 @@ use std::time::{Instant, SystemTime};
 use arc_swap::ArcSwap;
 use srpo_model_format::{FormatError, ModelFile};
 
+use crate::access::Access;
 use crate::actor::{Actor, ActorConfig, PrepareError};
 
 /// A prepared model and where it came from.
@@ -91,24 +92,25 @@ pub fn is_candidate(path: &Path) -> bool {
         && name.ends_with(".safetensors")
 }
 
-/// What identifies a file's content cheaply: a rewrite changes at least one of these.
+/// What identifies a file's content cheaply: a rewrite changes at least one of these; owner
+/// and mode are in it because access depends on them (a `chmod o-w` makes a refused file
+/// servable).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Fingerprint {
     len: u64,
     modified: Option<SystemTime>,
     inode: u64,
+    owner_mode: (u32, u32),
 }
 
 fn fingerprint(path: &Path) -> Option<Fingerprint> {
     let m = std::fs::metadata(path).ok()?;
-    #[cfg(unix)]
-    let inode = std::os::unix::fs::MetadataExt::ino(&m);
-    #[cfg(not(unix))]
-    let inode = 0;
+    use std::os::unix::fs::MetadataExt;
     Some(Fingerprint {
         len: m.len(),
         modified: m.modified().ok(),
-        inode,
+        inode: m.ino(),
+        owner_mode: (m.uid(), m.mode()),
     })
 }
 
@@ -140,8 +142,12 @@ fn dims_of(m: &ModelFile) -> (usize, usize) {
 
 /// Reads and validates a file, and checks `actor` can serve it (a sampler needs the
 /// behaviour model and critic); dims are checked by the caller.
-fn read_servable(path: &Path, actor: &ActorConfig) -> Result<ModelFile, Rejection> {
-    let m = ModelFile::read(path).map_err(|e| rejection_of(&e))?;
+fn read_servable(
+    path: &Path,
+    access: &Access,
+    actor: &ActorConfig,
+) -> Result<ModelFile, Rejection> {
+    let m = read_checked(path, access)?;
     match actor.unservable(&m) {
         Some(why) => Err(Rejection {
             version: Some(m.info.model_version),
@@ -150,6 +156,17 @@ fn read_servable(path: &Path, actor: &ActorConfig) -> Result<ModelFile, Rejectio
         }),
         None => Ok(m),
     }
+}
+
+/// Opens a file under the directory's access rules, reads and validates it.
+fn read_checked(path: &Path, access: &Access) -> Result<ModelFile, Rejection> {
+    let file = access.open(path).map_err(|e| Rejection {
+        version: None,
+        kind: "access",
+        reason: e.to_string(),
+    })?;
+    ModelFile::read_open_file(file, path, &srpo_model_format::Limits::default())
+        .map_err(|e| rejection_of(&e))
 }
 
 fn dims_rejection(version: u64, (s, a): (usize, usize), (so, ao): (usize, usize)) -> Rejection {
@@ -189,6 +206,7 @@ pub struct Registry {
     current: ArcSwap<Served>,
     control: Mutex<Control>,
     dir: PathBuf,
+    access: Access,
     actor: ActorConfig,
     obs_dim: usize,
     act_dim: usize,
@@ -202,8 +220,8 @@ impl Registry {
     /// Scans `dir` and serves its highest valid version, prepared as `actor` says. That model
     /// fixes the service's dims; files of other dims, and files `actor` cannot serve (a sampler
     /// needs the behaviour model and critic), are rejected, now and later. Every file is read
-    /// once.
-    pub fn open(dir: &Path, actor: ActorConfig) -> Result<Self, LoadError> {
+    /// once, under `access`'s rules (owner, mode, inside the directory).
+    pub fn open(dir: &Path, access: Access, actor: ActorConfig) -> Result<Self, LoadError> {
         std::fs::read_dir(dir).map_err(|error| LoadError::Dir {
             path: dir.to_path_buf(),
             error,
@@ -215,7 +233,7 @@ impl Registry {
             let Some(fp) = fingerprint(&path) else {
                 continue;
             };
-            let outcome = match read_servable(&path, &actor) {
+            let outcome = match read_servable(&path, &access, &actor) {
                 Ok(m) => {
                     let outcome = Outcome::Valid {
                         version: m.info.model_version,
@@ -274,6 +292,7 @@ impl Registry {
             }),
             control: Mutex::new(control),
             dir: dir.to_path_buf(),
+            access,
             actor,
             obs_dim: service_dims.0,
             act_dim: service_dims.1,
@@ -401,7 +420,7 @@ impl Registry {
 
     /// Reads a file and checks it fits the service.
     fn examine(&self, path: &Path) -> Result<ModelFile, Rejection> {
-        let m = read_servable(path, &self.actor)?;
+        let m = read_servable(path, &self.access, &self.actor)?;
         let service = (self.obs_dim, self.act_dim);
         if dims_of(&m) != service {
             return Err(dims_rejection(m.info.model_version, dims_of(&m), service));
@@ -445,7 +464,7 @@ impl Registry {
         let (path, model) = match preloaded {
             Some(p) => p,
             None => {
-                let m = ModelFile::read(&known_path).map_err(|e| load(reason_of(&e)))?;
+                let m = read_checked(&known_path, &self.access).map_err(|r| load(r.reason))?;
                 (known_path, m)
             }
         };
