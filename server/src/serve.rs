@@ -94,10 +94,17 @@ impl State {
         } else if header.deadline_unix_ns != 0 && unix_now_ns() > header.deadline_unix_ns {
             Status::DeadlineExpired
         } else {
-            match served.actor.act(obs, &mut response.action[..self.act_dim]) {
-                Ok(()) => {
+            let action = &mut response.action[..self.act_dim];
+            match served.actor.act(obs, action) {
+                Ok(()) if action.iter().all(|v| v.is_finite()) => {
                     response.act_len = self.act_dim as u32;
                     Status::Ok
+                }
+                // finite but huge inputs (say 3e38) overflow inside the network: a NaN
+                // action must never reach a motor as an answer
+                Ok(()) => {
+                    action.fill(0.0);
+                    Status::NonFinite
                 }
                 // sizes were checked above: this is a bug, reported and survived
                 Err(e) => {
@@ -287,7 +294,13 @@ impl State {
 
 /// Serves until SIGINT/SIGTERM or until `stop` is set.
 pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeError> {
-    let registry = Arc::new(Registry::open(&config.models, config.actor)?);
+    let access = crate::access::Access::new(&config.models, config.allow_foreign_files).map_err(
+        |error| crate::registry::LoadError::Dir {
+            path: config.models.clone(),
+            error,
+        },
+    )?;
+    let registry = Arc::new(Registry::open(&config.models, access, config.actor)?);
     let served = registry.current();
     let (obs_dim, act_dim) = (served.actor.obs_dim(), served.actor.act_dim());
     if act_dim > MAX_ACT || obs_dim > MAX_OBS {
@@ -313,6 +326,14 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .config(&iox)
         .create::<ipc::Service>()
         .map_err(ipc("creating the node"))?;
+    // a killed predecessor still holds its port slots: free them before opening ours
+    let cleaned = node.try_cleanup_dead_nodes();
+    if cleaned.cleanups > 0 {
+        tracing::info!(
+            cleaned = cleaned.cleanups,
+            "removed the resources of dead processes"
+        );
+    }
     let names = ServiceNames::new(&config.service);
     let name = |s: &str| -> Result<ServiceName, ServeError> {
         s.try_into()

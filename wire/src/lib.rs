@@ -104,7 +104,8 @@ pub enum Status {
     BadProtocol = 1,
     /// The observation's length is not the model's `obs_dim`.
     WrongObsLen = 2,
-    /// The observation holds NaN or infinity.
+    /// The observation holds NaN or infinity, or values so large that the action computed
+    /// from them is not finite.
     NonFinite = 3,
     /// The request arrived after its deadline.
     DeadlineExpired = 4,
