@@ -11,22 +11,25 @@ use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 
 static BUILT: Mutex<Vec<String>> = Mutex::new(Vec::new());
 
-/// Path of a workspace binary, built (once per test process) in this test's profile if
-/// `cargo test` has not built it already.
+/// Path of a workspace binary, built (once per process) in the caller's profile if cargo has
+/// not built it already. Works from a test (`target/<profile>/deps/<test>`) and from a
+/// workspace binary (`target/<profile>/<bin>`).
 pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_else(|e| panic!("current_exe: {e}"));
-    // target/<profile>/deps/<test-binary>
-    let profile_dir = exe
+    let mut profile_dir = exe
         .parent()
-        .and_then(Path::parent)
-        .unwrap_or_else(|| panic!("unexpected test binary location {}", exe.display()))
+        .unwrap_or_else(|| panic!("unexpected binary location {}", exe.display()))
         .to_path_buf();
+    if profile_dir.file_name().is_some_and(|n| n == "deps") {
+        profile_dir.pop();
+    }
     let path = profile_dir.join(bin);
     let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
     if !built.iter().any(|b| b == bin) {
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         let mut cmd = Command::new(env!("CARGO"));
-        cmd.args(["build", "--quiet", "-p", package, "--bin", bin]);
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["build", "--quiet", "-p", package, "--bin", bin]);
         if release {
             cmd.arg("--release");
         }
@@ -98,6 +101,31 @@ impl Drop for IoxEnv {
         // declared before the processes of a test, so dropped after them
         self.remove_leftovers();
     }
+}
+
+/// Number of `/dev/shm/srpo_<domain>_*` files: the domain's shared memory.
+pub fn shm_files(domain: &str) -> usize {
+    let prefix = format!("srpo_{domain}_");
+    std::fs::read_dir("/dev/shm")
+        .map(|entries| {
+            entries
+                .flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+/// Resident memory of a process, KiB (`VmRSS` of `/proc/PID/status`).
+pub fn rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Open file descriptors of a process (`/proc/PID/fd`).
+pub fn open_fds(pid: u32) -> Option<usize> {
+    Some(std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count())
 }
 
 /// Removes `/dev/shm/srpo_<domain>_*`, the shared memory of an iceoryx2 domain (see
@@ -211,18 +239,32 @@ pub fn start_server_with(
     extra: &[&str],
     log: &Path,
 ) -> Proc {
+    let mut p = spawn_server(env, models, service, wait, extra, log);
+    wait_for_server(env, service, &mut p, log);
+    p
+}
+
+/// Starts `srpo-server` without waiting for it to come up.
+pub fn spawn_server(
+    env: &IoxEnv,
+    models: &Path,
+    service: &str,
+    wait: &str,
+    extra: &[&str],
+    log: &Path,
+) -> Proc {
     let mut cmd = Command::new(cargo_bin("srpo-server", "srpo-server"));
     cmd.arg("--models")
         .arg(models)
         .args(["--service", service, "--wait", wait, "--cleanup-ms", "100"])
         .args(extra)
         .args(env.args());
-    let mut p = Proc::spawn("srpo-server", cmd, log);
-    wait_for_server(env, service, &mut p, log);
-    p
+    Proc::spawn("srpo-server", cmd, log)
 }
 
-fn wait_for_server(env: &IoxEnv, service: &str, p: &mut Proc, log: &Path) {
+/// Waits (up to 20 s) until the server of `service` answers a status request; panics with
+/// its log if it exits or never comes up.
+pub fn wait_for_server(env: &IoxEnv, service: &str, p: &mut Proc, log: &Path) {
     let deadline = Instant::now() + Duration::from_secs(20);
     while Instant::now() < deadline {
         if let Ok(Some(status)) = p.child.try_wait() {

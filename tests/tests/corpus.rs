@@ -459,6 +459,77 @@ fn every_hostile_file_is_a_typed_error_within_a_memory_bound() {
         "{} hostile files rejected; by error: {by_kind:?}; worst peak/input ratio {worst_ratio:.2}",
         cases.len()
     );
+    // `SRPO_WRITE_HOSTILE_CORPUS=DIR` writes the small cases (not the hopper-sized ones) as
+    // files: that is how testdata/hostile (and the fuzzer's seeds) were made
+    if let Some(dir) = std::env::var_os("SRPO_WRITE_HOSTILE_CORPUS") {
+        let dir = std::path::PathBuf::from(dir);
+        std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{e}"));
+        // one file per kind of fault (not every tensor's NaN, not every truncation length)
+        let mut kinds = std::collections::HashSet::new();
+        let mut i = 0;
+        for c in &cases {
+            let name: String = c
+                .label
+                .chars()
+                .map(|ch| if ch.is_ascii_alphanumeric() { ch } else { '_' })
+                .take(60)
+                .collect();
+            let kind: String = if c.label.contains("truncated to") {
+                name.clone()
+            } else if c.label.contains("bit flip") {
+                // a handful of flips, not one per position
+                format!("flip{}", kinds.len() % 8)
+            } else {
+                name.chars().take(32).collect()
+            };
+            let truncation_kept = c
+                .label
+                .strip_suffix(" bytes")
+                .and_then(|l| l.rsplit(' ').next())
+                .and_then(|n| n.parse::<usize>().ok())
+                .is_none_or(|n| n < 10 || n % 2000 == 0);
+            if c.label.starts_with("hopper")
+                || c.bytes.len() > 64 * 1024
+                || !truncation_kept
+                || !kinds.insert(kind)
+                || ModelFile::parse(&c.bytes).is_ok()
+            {
+                continue;
+            }
+            std::fs::write(dir.join(format!("{i:03}-{name}.bin")), &c.bytes)
+                .unwrap_or_else(|e| panic!("{e}"));
+            i += 1;
+        }
+    }
+}
+
+/// The committed hostile corpus (`testdata/hostile`, also the fuzzer's seeds): every file is
+/// a typed error, within the same memory bound, never a panic.
+#[test]
+fn every_committed_hostile_file_is_rejected() {
+    let dir = srpo_tests::testdata().join("hostile");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+        let path = e.unwrap_or_else(|e| panic!("{e}")).path();
+        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{e}"));
+        let mut result = None;
+        let info = allocation_counter::measure(|| {
+            result = Some(catch_unwind(|| ModelFile::parse(&bytes)));
+        });
+        match result {
+            Some(Ok(Err(_))) => {}
+            Some(Ok(Ok(_))) => panic!("{}: accepted", path.display()),
+            _ => panic!("{}: parser panicked", path.display()),
+        }
+        assert!(
+            info.bytes_max <= 3 * bytes.len() as u64 + (1 << 20),
+            "{}: {} bytes allocated",
+            path.display(),
+            info.bytes_max
+        );
+        n += 1;
+    }
+    assert!(n >= 100, "only {n} committed hostile files");
 }
 
 /// A flipped bit anywhere is either rejected, or (informational metadata only) loads the very

@@ -8,6 +8,9 @@ mod corpus;
 mod golden;
 /// `act` allocates nothing in steady state.
 mod no_alloc;
+/// `srpo-torture`'s scenarios in short: hostile wire clients, kill -9 faults, a soak; the
+/// server's access rules.
+mod reliability;
 /// Hot reload: versions swapped under load, faulty files rejected, pin / unpin / rollback.
 mod reload;
 /// Write → read round trips and the atomic writer.

@@ -2,13 +2,17 @@
 //! every answer against the in-process forward of the model the answer says computed it:
 //! either the one `--model` file, or any version in `--models DIR` (hot reload). With
 //! `--monotonic`, versions must never go backwards. Runs `--n` requests, or until
-//! `--until-file` exists. Prints one JSON line `{"ok", "wrong", "errors", "versions"}`; exits 0
-//! iff every request was answered and none was wrong.
+//! `--until-file` exists. With `--retry`, timeouts and a gone server are retried (the request
+//! is sent again until answered): an outage is the time from the first failed attempt to the
+//! next answer. Prints one JSON line `{"ok", "wrong", "errors", "versions", "p50_us",
+//! "p99_us", "p999_us", "max_us", "outages", "max_outage_ms"}` (latency of answered attempts);
+//! exits 0 iff every request was answered and none was wrong.
 #![forbid(unsafe_code)]
 
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
+use hdrhistogram::Histogram;
 use srpo_client::{ClientError, ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::ModelFile;
 use srpo_policy::Policy;
@@ -138,6 +142,9 @@ fn main() -> std::process::ExitCode {
     let mut want = vec![0.0f32; act_dim];
     let mut got = vec![0.0f32; act_dim];
     let mut last_version = 0u64;
+    let mut latency = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
+        .unwrap_or_else(|e| panic!("histogram bounds: {e}"));
+    let (mut outages, mut max_outage) = (0u64, Duration::ZERO);
     let start = Instant::now();
     let mut i = 0u64;
     'requests: loop {
@@ -150,9 +157,16 @@ fn main() -> std::process::ExitCode {
         }
         i += 1;
         let obs = rng.vec(obs_dim, 2.0);
+        let mut failed_since: Option<Instant> = None;
         loop {
+            let t0 = Instant::now();
             match client.act_into(&obs, &mut got) {
                 Ok(answer) => {
+                    latency.saturating_record(t0.elapsed().as_nanos() as u64);
+                    if let Some(since) = failed_since {
+                        outages += 1;
+                        max_outage = max_outage.max(since.elapsed());
+                    }
                     let v = answer.model_version;
                     versions.insert(v);
                     let policy = match fixed_version {
@@ -177,6 +191,7 @@ fn main() -> std::process::ExitCode {
                 }
                 Err(e @ (ClientError::Timeout(_) | ClientError::ServerGone(_))) if a.retry => {
                     errors += 1;
+                    failed_since.get_or_insert(t0);
                     if start.elapsed() > a.budget {
                         eprintln!("check_client: giving up: {e}");
                         break 'requests;
@@ -191,9 +206,15 @@ fn main() -> std::process::ExitCode {
             }
         }
     }
+    let us = |q: f64| latency.value_at_quantile(q) as f64 / 1e3;
     println!(
-        "{{\"ok\": {ok}, \"wrong\": {wrong}, \"errors\": {errors}, \"versions\": {:?}}}",
-        versions.into_iter().collect::<Vec<_>>()
+        "{{\"ok\": {ok}, \"wrong\": {wrong}, \"errors\": {errors}, \"versions\": {:?}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}, \"outages\": {outages}, \"max_outage_ms\": {:.1}}}",
+        versions.into_iter().collect::<Vec<_>>(),
+        us(0.5),
+        us(0.99),
+        us(0.999),
+        latency.max() as f64 / 1e3,
+        max_outage.as_secs_f64() * 1e3,
     );
     let expected = if a.until_file.is_some() { i } else { a.n };
     if ok == expected && ok > 0 && wrong == 0 && errors == 0
