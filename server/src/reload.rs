@@ -28,16 +28,32 @@ pub fn spawn(registry: Arc<Registry>, poll: Duration, stop: Arc<AtomicBool>) -> 
         })
 }
 
-fn run(registry: &Registry, poll: Duration, stop: &AtomicBool) {
-    let dir: PathBuf = registry.dir().to_path_buf();
-    let (tx, rx) = mpsc::channel();
-    let watcher = notify::recommended_watcher(move |event: notify::Result<notify::Event>| {
+/// The directory's inode: a directory removed and recreated is a new one, and the old watch
+/// went with the old one.
+fn inode(dir: &std::path::Path) -> Option<u64> {
+    Some(std::os::unix::fs::MetadataExt::ino(
+        &std::fs::metadata(dir).ok()?,
+    ))
+}
+
+fn watch(
+    dir: &std::path::Path,
+    tx: mpsc::Sender<()>,
+) -> notify::Result<notify::RecommendedWatcher> {
+    let mut w = notify::recommended_watcher(move |event: notify::Result<notify::Event>| {
         if event.is_ok() {
             let _ = tx.send(());
         }
-    })
-    .and_then(|mut w| w.watch(&dir, RecursiveMode::NonRecursive).map(|()| w));
-    let _watcher = match watcher {
+    })?;
+    w.watch(dir, RecursiveMode::NonRecursive)?;
+    Ok(w)
+}
+
+fn run(registry: &Registry, poll: Duration, stop: &AtomicBool) {
+    let dir: PathBuf = registry.dir().to_path_buf();
+    let (tx, rx) = mpsc::channel();
+    let mut watched = inode(&dir);
+    let mut watcher = match watch(&dir, tx.clone()) {
         Ok(w) => {
             tracing::info!(dir = %dir.display(), poll_ms = poll.as_millis() as u64, "watching the model directory");
             Some(w)
@@ -56,6 +72,24 @@ fn run(registry: &Registry, poll: Duration, stop: &AtomicBool) {
             Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => std::thread::sleep(poll),
         }
+        let now = inode(&dir);
+        if now != watched {
+            match now {
+                None => {
+                    tracing::warn!(dir = %dir.display(), "model directory gone; serving the current model until it is back")
+                }
+                Some(_) => {
+                    // removed and restored (the poll found it): watch the new directory
+                    tracing::info!(dir = %dir.display(), "model directory back; watching it");
+                    watcher = watch(&dir, tx.clone()).ok();
+                }
+            }
+            watched = now;
+        }
+        if now.is_none() {
+            continue;
+        }
         registry.rescan();
     }
+    drop(watcher);
 }
