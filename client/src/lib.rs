@@ -25,11 +25,15 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::event::EventOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
-pub use srpo_wire::{ControlOp, ControlResponse, ServerStatus, Status, VersionState, WaitMode};
 use srpo_wire::{
-    ControlRequest, MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServiceNames,
-    StatusRequest, attr, iceoryx_config,
+    BatchHeader, BatchResponseHeader, ControlRequest, MAX_ACT, PROTOCOL_VERSION, PolicyResponse,
+    RequestHeader, ServiceNames, StatusRequest, attr, iceoryx_config,
 };
+pub use srpo_wire::{ControlOp, ControlResponse, ServerStatus, Status, VersionState, WaitMode};
+pub use srpo_wire::{MAX_BATCH, ObservationHeader};
+
+pub mod stream;
+pub use stream::{ActionSubscriber, ObservationPublisher, StreamAction};
 
 /// Why a call failed. Controllers branch on these.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -139,6 +143,7 @@ type PolicyPort = Client<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>
 type SidePort<Req, Resp> = Client<ipc::Service, Req, (), Resp, ()>;
 type StatusPort = SidePort<StatusRequest, ServerStatus>;
 type ControlPort = SidePort<ControlRequest, ControlResponse>;
+type BatchPort = Client<ipc::Service, [f32], BatchHeader, [f32], BatchResponseHeader>;
 type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
     [f32],
@@ -152,12 +157,50 @@ struct Connection {
     port: PolicyPort,
     status: Option<StatusPort>,
     control: Option<ControlPort>,
+    batch: Option<BatchPort>,
     wake_server_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     wake_server: Notifier<ipc::Service>,
     wake_me: Option<Listener<ipc::Service>>,
 }
 
 impl Connection {
+    /// Polls `receive` until it yields, as the wait mode says (spin; or poll `block_spin`,
+    /// then sleep on the wake-clients listener); `None` after `timeout`.
+    fn await_answer<R>(
+        &self,
+        timeout: Duration,
+        block_spin: Duration,
+        mut receive: impl FnMut() -> Result<Option<R>, ClientError>,
+    ) -> Result<Option<R>, ClientError> {
+        let start = Instant::now();
+        let mut spins: u32 = 0;
+        loop {
+            if let Some(r) = receive()? {
+                return Ok(Some(r));
+            }
+            match &self.wake_me {
+                Some(_) if start.elapsed() < block_spin => core::hint::spin_loop(),
+                Some(listener) => {
+                    let left = timeout.saturating_sub(start.elapsed());
+                    if left.is_zero() {
+                        return Ok(None);
+                    }
+                    // a wake-up may be for another client's answer: loop and look again
+                    listener
+                        .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
+                        .map_err(ipc("waiting"))?;
+                }
+                None => {
+                    spins = spins.wrapping_add(1);
+                    if spins.is_multiple_of(1024) && start.elapsed() >= timeout {
+                        return Ok(None);
+                    }
+                    core::hint::spin_loop();
+                }
+            }
+        }
+    }
+
     /// Wakes the server if it blocks (a spinning server has no listener and needs no syscall).
     fn wake_server(&self) -> Result<(), ClientError> {
         if self
@@ -347,6 +390,7 @@ impl PolicyClient {
             port,
             status: None,
             control: None,
+            batch: None,
             wake_server_service,
             wake_server,
             wake_me,
@@ -476,36 +520,15 @@ impl PolicyClient {
             return Err(self.check_server());
         }
         conn.wake_server()?;
-        let start = Instant::now();
-        let mut spins: u32 = 0;
-        let response = loop {
-            match pending.receive() {
-                Ok(Some(r)) => break *r.payload(),
-                Ok(None) => {}
-                Err(e) => return Err(ClientError::Ipc(format!("receiving: {e:?}"))),
-            }
-            match &conn.wake_me {
-                Some(_) if start.elapsed() < block_spin => core::hint::spin_loop(),
-                Some(listener) => {
-                    let left = timeout.saturating_sub(start.elapsed());
-                    if left.is_zero() {
-                        drop(pending);
-                        return Err(self.check_server());
-                    }
-                    // a wake-up may be for another client's answer: loop and look again
-                    listener
-                        .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
-                        .map_err(ipc("waiting"))?;
-                }
-                None => {
-                    spins = spins.wrapping_add(1);
-                    if spins.is_multiple_of(1024) && start.elapsed() >= timeout {
-                        drop(pending);
-                        return Err(self.check_server());
-                    }
-                    core::hint::spin_loop();
-                }
-            }
+        let answer = conn.await_answer(timeout, block_spin, || {
+            pending
+                .receive()
+                .map(|r| r.map(|r| *r.payload()))
+                .map_err(|e| ClientError::Ipc(format!("receiving: {e:?}")))
+        })?;
+        drop(pending);
+        let Some(response) = answer else {
+            return Err(self.check_server());
         };
         if response.seq != seq {
             return Err(ClientError::Ipc(format!(
@@ -523,6 +546,110 @@ impl PolicyClient {
             model_version: response.model_version,
             seq,
             server_ns: response.compute_ns,
+        })
+    }
+
+    /// The actions of up to [`MAX_BATCH`] observations in one request, evaluated by the server
+    /// as one batch: `obs` is row-major `[count, obs_dim]`, `actions` receives
+    /// `[count, act_dim]`. For multi-robot controllers and rollout-based planners.
+    pub fn act_batch(&mut self, obs: &[f32], actions: &mut [f32]) -> Result<Answer, ClientError> {
+        self.connection()?;
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let count = obs.len() / o.max(1);
+        if count == 0 || count > MAX_BATCH || count * o != obs.len() {
+            return Err(ClientError::DimMismatch {
+                what: "batched observations (a multiple of obs_dim, at most MAX_BATCH rows)",
+                expected: o,
+                found: obs.len(),
+            });
+        }
+        if actions.len() < count * a {
+            return Err(ClientError::DimMismatch {
+                what: "batched action buffer",
+                expected: count * a,
+                found: actions.len(),
+            });
+        }
+        self.seq += 1;
+        let (seq, timeout, block_spin) = (self.seq, self.opts.timeout, self.opts.block_spin);
+        let node = &self.node;
+        let batch_name = self.names.batch.clone();
+        let conn = self
+            .conn
+            .as_mut()
+            .ok_or_else(|| ClientError::ServerGone(batch_name.clone()))?;
+        if conn.batch.is_none() {
+            let name: ServiceName = batch_name
+                .as_str()
+                .try_into()
+                .map_err(ipc("service name"))?;
+            let port = node
+                .service_builder(&name)
+                .request_response::<[f32], [f32]>()
+                .request_user_header::<BatchHeader>()
+                .response_user_header::<BatchResponseHeader>()
+                .open()
+                .map_err(ipc("opening the batch service"))?
+                .client_builder()
+                .initial_max_slice_len(MAX_BATCH * o)
+                .create()
+                .map_err(ipc("creating the batch port"))?;
+            conn.batch = Some(port);
+        }
+        let port = conn
+            .batch
+            .as_ref()
+            .ok_or_else(|| ClientError::Ipc("no batch port".into()))?;
+        let mut req = port
+            .loan_slice_uninit(obs.len())
+            .map_err(ipc("loaning a batched request"))?;
+        *req.user_header_mut() = BatchHeader {
+            protocol: PROTOCOL_VERSION,
+            count: count as u32,
+            seq,
+            deadline_unix_ns: 0,
+        };
+        let pending = req
+            .write_from_slice(obs)
+            .send()
+            .map_err(ipc("sending the batched request"))?;
+        if pending.number_of_server_connections() == 0 {
+            drop(pending);
+            return Err(self.check_server());
+        }
+        conn.wake_server()?;
+        let mut status = Status::Unknown;
+        let answer = conn.await_answer(timeout, block_spin, || {
+            let Some(r) = pending
+                .receive()
+                .map_err(|e| ClientError::Ipc(format!("receiving: {e:?}")))?
+            else {
+                return Ok(None);
+            };
+            let h = *r.user_header();
+            status = Status::from_u32(h.status);
+            let values: &[f32] = r.payload();
+            let n = values.len().min(actions.len());
+            actions[..n].copy_from_slice(&values[..n]);
+            Ok(Some(h))
+        })?;
+        drop(pending);
+        let Some(h) = answer else {
+            return Err(self.check_server());
+        };
+        if h.seq != seq {
+            return Err(ClientError::Ipc(format!(
+                "answer for batch {} arrived for batch {seq}",
+                h.seq
+            )));
+        }
+        if status != Status::Ok {
+            return Err(ClientError::Rejected(status));
+        }
+        Ok(Answer {
+            model_version: h.model_version,
+            seq,
+            server_ns: h.compute_ns,
         })
     }
 

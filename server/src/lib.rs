@@ -15,10 +15,12 @@
 
 pub mod access;
 pub mod actor;
+mod answer;
 pub mod registry;
 pub mod reload;
 mod serve;
 pub mod stats;
+pub mod stream;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -28,6 +30,7 @@ use std::time::Duration;
 pub use actor::{ActorConfig, PolicyKind};
 pub use serve::run_until;
 pub use srpo_wire::WaitMode;
+pub use stream::StreamConfig;
 
 /// Everything the server needs to start.
 #[derive(Debug, Clone)]
@@ -62,6 +65,8 @@ pub struct Config {
     pub actor: ActorConfig,
     /// Read model files of other users and world-writable ones too (see [`access`]).
     pub allow_foreign_files: bool,
+    /// Also serve the streaming topics (request-response is always served).
+    pub stream: Option<StreamConfig>,
 }
 
 impl Config {
@@ -81,6 +86,7 @@ impl Config {
             iox_root: None,
             actor: ActorConfig::default(),
             allow_foreign_files: false,
+            stream: None,
         }
     }
 }

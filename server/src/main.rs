@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use srpo_policy::Kernel;
-use srpo_server::{ActorConfig, Config, PolicyKind, WaitMode};
+use srpo_server::{ActorConfig, Config, PolicyKind, StreamConfig, WaitMode};
 
 /// Serve an SRPO policy to controller processes over iceoryx2 shared memory.
 ///
@@ -80,6 +80,24 @@ struct Args {
     /// Samplers: seed of the sampling noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// request: answer request-response clients (always on, with batched requests on
+    /// SERVICE/batch). stream: also subscribe to observations on --obs-topic and publish each
+    /// action on --action-topic, with the observation's source id and sequence number.
+    #[arg(long, default_value = "request", value_parser = ["request", "stream"])]
+    mode: String,
+    /// Stream mode: the observation topic (default SERVICE/obs).
+    #[arg(long)]
+    obs_topic: Option<String>,
+    /// Stream mode: the action topic (default SERVICE/actions).
+    #[arg(long)]
+    action_topic: Option<String>,
+    /// Stream mode: sources whose last action a late subscriber is sent.
+    #[arg(long, default_value_t = 64)]
+    history: usize,
+    /// Stream mode: observation samples buffered for the server; publishers see
+    /// backpressure beyond it, never a silent overwrite.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    obs_buffer: u32,
     /// Also read model files owned by other users or writable by everyone. By default they are
     /// refused (a model file decides every action the robot takes); links must point inside
     /// --models either way.
@@ -105,7 +123,21 @@ fn main() -> ExitCode {
     } else {
         builder.init();
     }
+    let stream = (args.mode == "stream").then(|| {
+        let mut s = StreamConfig::for_service(&args.service);
+        if let Some(t) = &args.obs_topic {
+            s.obs_topic = t.clone();
+        }
+        if let Some(t) = &args.action_topic {
+            s.action_topic = t.clone();
+        }
+        s.history = args.history;
+        s.obs_buffer = args.obs_buffer as usize;
+        s.max_ports = args.max_clients;
+        s
+    });
     let config = Config {
+        stream,
         wait: WaitMode::from_name(&args.wait).unwrap_or(WaitMode::Block),
         block_spin: Duration::from_micros(args.block_spin_us),
         pin_cpu: args.pin_cpu,

@@ -10,9 +10,10 @@ use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use srpo_wire::{
-    ControlOp, ControlRequest, ControlResponse, MAX_ACT, MAX_LISTED_VERSIONS, MAX_OBS,
-    PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServerStatus, ServiceNames, Status,
-    StatusRequest, VersionEntry, WaitMode, iceoryx_config, policy_attributes, unix_now_ns,
+    BatchHeader, BatchResponseHeader, ControlOp, ControlRequest, ControlResponse, MAX_ACT,
+    MAX_BATCH, MAX_LISTED_VERSIONS, MAX_OBS, PROTOCOL_VERSION, PolicyResponse, RequestHeader,
+    ServerStatus, ServiceNames, Status, StatusRequest, VersionEntry, WaitMode, iceoryx_config,
+    policy_attributes,
 };
 
 use crate::registry::Registry;
@@ -22,6 +23,7 @@ use crate::{Config, ServeError};
 type PolicyServer = Server<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>;
 type StatusServer = Server<ipc::Service, StatusRequest, (), ServerStatus, ()>;
 type ControlServer = Server<ipc::Service, ControlRequest, (), ControlResponse, ()>;
+type BatchServer = Server<ipc::Service, [f32], BatchHeader, [f32], BatchResponseHeader>;
 type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
     [f32],
@@ -52,6 +54,10 @@ struct State {
     wait: WaitMode,
     policy_service: PolicyService,
     server: PolicyServer,
+    batch_server: BatchServer,
+    /// The batched answer's buffer, `MAX_BATCH × act_dim`.
+    batch_actions: Vec<f32>,
+    stream: Option<crate::stream::Stream>,
     status_server: StatusServer,
     wake_clients: Notifier<ipc::Service>,
     wake_clients_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
@@ -85,32 +91,21 @@ impl State {
             model_version: served.version,
             ..PolicyResponse::default()
         };
-        let status = if header.protocol != PROTOCOL_VERSION {
-            Status::BadProtocol
-        } else if obs.len() != self.obs_dim {
-            Status::WrongObsLen
-        } else if !obs.iter().all(|v| v.is_finite()) {
-            Status::NonFinite
-        } else if header.deadline_unix_ns != 0 && unix_now_ns() > header.deadline_unix_ns {
-            Status::DeadlineExpired
-        } else {
-            let action = &mut response.action[..self.act_dim];
-            match served.actor.act(obs, action) {
-                Ok(()) if action.iter().all(|v| v.is_finite()) => {
+        let status = match crate::answer::validate(
+            header.protocol,
+            obs,
+            1,
+            self.obs_dim,
+            header.deadline_unix_ns,
+        ) {
+            Err(s) => s,
+            Ok(()) => {
+                let action = &mut response.action[..self.act_dim];
+                let s = crate::answer::compute(&served.actor, obs, action, header.seq);
+                if s == Status::Ok {
                     response.act_len = self.act_dim as u32;
-                    Status::Ok
                 }
-                // finite but huge inputs (say 3e38) overflow inside the network: a NaN
-                // action must never reach a motor as an answer
-                Ok(()) => {
-                    action.fill(0.0);
-                    Status::NonFinite
-                }
-                // sizes were checked above: this is a bug, reported and survived
-                Err(e) => {
-                    tracing::error!(seq = header.seq, error = %e, "computing the action failed");
-                    Status::Internal
-                }
+                s
             }
         };
         if status != Status::Ok {
@@ -143,12 +138,71 @@ impl State {
         true
     }
 
-    /// Drains the policy queue; wakes blocking clients once if anything was answered.
+    /// Answers one batched request if one is waiting; returns whether it did.
+    fn serve_batch_one(&mut self) -> bool {
+        let active = match self.batch_server.receive() {
+            Ok(Some(a)) => a,
+            Ok(None) => return false,
+            Err(e) => {
+                tracing::warn!(error = ?e, "receiving a batched request failed");
+                return false;
+            }
+        };
+        let t0 = Instant::now();
+        let h = *active.user_header();
+        let obs: &[f32] = active.payload();
+        let count = h.count as usize;
+        let served = self.registry.current();
+        let status = match (count <= MAX_BATCH)
+            .then_some(())
+            .ok_or(Status::WrongObsLen)
+            .and_then(|()| {
+                crate::answer::validate(h.protocol, obs, count, self.obs_dim, h.deadline_unix_ns)
+            }) {
+            Err(s) => s,
+            Ok(()) => {
+                let out = &mut self.batch_actions[..count * self.act_dim];
+                crate::answer::compute(&served.actor, obs, out, h.seq)
+            }
+        };
+        let len = if status == Status::Ok {
+            count * self.act_dim
+        } else {
+            0
+        };
+        match active.loan_slice_uninit(len) {
+            Ok(r) => {
+                let mut r = r.write_from_slice(&self.batch_actions[..len]);
+                *r.user_header_mut() = BatchResponseHeader {
+                    seq: h.seq,
+                    model_version: served.version,
+                    compute_ns: t0.elapsed().as_nanos() as u64,
+                    status: status as u32,
+                    count: if len > 0 { count as u32 } else { 0 },
+                };
+                if let Err(e) = r.send() {
+                    tracing::debug!(error = ?e, seq = h.seq, "batched response not delivered");
+                }
+            }
+            Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no batched response slot"),
+        }
+        self.stats.record(status, t0.elapsed().as_nanos() as u64);
+        true
+    }
+
+    /// Drains the policy, batch and stream queues; wakes blocking clients after each answer.
     fn serve_all(&mut self) -> usize {
         let mut n = 0;
         while self.serve_one() {
             n += 1;
             self.notify_clients();
+        }
+        while self.serve_batch_one() {
+            n += 1;
+            self.notify_clients();
+        }
+        if let Some(stream) = &mut self.stream {
+            n += stream.serve_all(&self.registry, &mut self.stats);
         }
         n
     }
@@ -271,6 +325,9 @@ impl State {
     fn housekeeping(&mut self, node: &Node<ipc::Service>) {
         self.serve_status();
         self.serve_control();
+        if let Some(stream) = &mut self.stream {
+            stream.replay_for_new_subscribers();
+        }
         if self.last_cleanup.elapsed() >= self.cleanup_interval {
             let state = node.try_cleanup_dead_nodes();
             if state.cleanups > 0 || state.failed_cleanups > 0 {
@@ -358,6 +415,32 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 names.policy
             ))
         })?;
+    let batch_server = node
+        .service_builder(&name(&names.batch)?)
+        .request_response::<[f32], [f32]>()
+        .request_user_header::<BatchHeader>()
+        .response_user_header::<BatchResponseHeader>()
+        .max_clients(config.max_clients)
+        .max_servers(2)
+        .max_nodes(config.max_clients + 8)
+        .max_active_requests_per_client(2)
+        .max_loaned_requests(2)
+        .max_response_buffer_size(2)
+        .enable_fire_and_forget_requests(false)
+        .open_or_create_with_attributes(&attrs)
+        .map_err(ipc("opening the batch service"))?
+        .server_builder()
+        .initial_max_slice_len(MAX_BATCH * act_dim)
+        .create()
+        .map_err(ipc("creating the batch server port"))?;
+    let stream = match &config.stream {
+        Some(sc) => {
+            let s = crate::stream::Stream::open(&node, sc, obs_dim, act_dim)?;
+            tracing::info!(obs_topic = %sc.obs_topic, action_topic = %sc.action_topic, history = sc.history, "streaming");
+            Some(s)
+        }
+        None => None,
+    };
     let status_server: StatusServer =
         side_server(&node, &name(&names.status)?, config.max_clients, "status")?;
     let control_server: ControlServer =
@@ -400,6 +483,9 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         wait: config.wait,
         policy_service,
         server,
+        batch_server,
+        batch_actions: vec![0.0; MAX_BATCH * act_dim],
+        stream,
         status_server,
         wake_clients,
         wake_clients_service,
@@ -420,7 +506,11 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 .listener_builder()
                 .create()
                 .map_err(ipc("creating the wake-server listener"))?;
-            block_loop(&node, &mut state, &listener, config.block_spin, &stop)
+            let stream_listener = state.stream.as_ref().map(|s| s.listener()).transpose()?;
+            let listeners: Vec<&Listener<ipc::Service>> = std::iter::once(&listener)
+                .chain(stream_listener.as_ref())
+                .collect();
+            block_loop(&node, &mut state, &listeners, config.block_spin, &stop)
         }
     };
     stop.store(true, Ordering::Relaxed);
@@ -485,25 +575,30 @@ fn spin_loop(
 fn block_loop(
     node: &Node<ipc::Service>,
     s: &mut State,
-    listener: &Listener<ipc::Service>,
+    listeners: &[&Listener<ipc::Service>],
     spin: Duration,
     stop: &AtomicBool,
 ) -> Result<(), ServeError> {
     let waitset = WaitSetBuilder::new()
         .create::<ipc::Service>()
         .map_err(ipc("creating the waitset"))?;
-    let wake = waitset
-        .attach_notification(listener)
-        .map_err(ipc("attaching the listener"))?;
+    // requests and stream samples wake the same way: any of these listeners
+    let wakes = listeners
+        .iter()
+        .map(|l| waitset.attach_notification(*l))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(ipc("attaching the listeners"))?;
     let tick = waitset
         .attach_interval(TICK)
         .map_err(ipc("attaching the interval"))?;
     loop {
         let result = waitset
             .wait_and_process_once(|id| {
-                if id.has_event_from(&wake) {
+                if wakes.iter().any(|w| id.has_event_from(w)) {
                     // consume the wake-ups before draining, so none is lost
-                    let _ = listener.try_wait(|_| {});
+                    for l in listeners {
+                        let _ = l.try_wait(|_| {});
+                    }
                     s.serve_all();
                     s.serve_status();
                     s.serve_control();

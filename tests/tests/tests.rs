@@ -20,6 +20,9 @@ mod samplers;
 /// The server as a child process with real clients: correctness under load, bad input,
 /// killed clients and servers, shutdown.
 mod serving;
+/// Streaming mode: 3 sources × 10k observations, batched requests in both modes, late
+/// subscribers.
+mod streaming;
 /// The trainer end to end: toys, Pendulum, resume, upstream checkpoints, train while serving.
 mod training;
 /// The trainer's networks, losses and SRPO gradient against PyTorch's golden fixture; the

@@ -22,6 +22,12 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use iceoryx2::prelude::*;
 
+pub mod stream;
+pub use stream::{
+    ACTION_REPLAY, ActionHeader, BatchHeader, BatchResponseHeader, MAX_BATCH, ObservationHeader,
+    StreamNames,
+};
+
 /// The protocol this crate speaks.
 pub const PROTOCOL_VERSION: u32 = 1;
 /// Largest action the response carries.
@@ -357,6 +363,8 @@ pub struct ServiceNames {
     pub wake_clients: String,
     /// The operator control request-response service.
     pub control: String,
+    /// Batched requests (see [`stream`]).
+    pub batch: String,
 }
 
 impl ServiceNames {
@@ -368,6 +376,7 @@ impl ServiceNames {
             wake_server: format!("{base}/wake-server"),
             wake_clients: format!("{base}/wake-clients"),
             control: format!("{base}/control"),
+            batch: format!("{base}/batch"),
         }
     }
 }

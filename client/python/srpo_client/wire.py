@@ -74,6 +74,60 @@ class PolicyResponse(ctypes.Structure):
         return "srpo.PolicyResponse.v1"
 
 
+#: Most observations one observation sample (or batched request) carries.
+MAX_BATCH = 64
+#: `ActionHeader.flags`: a replay of the source's last action for a late subscriber.
+ACTION_REPLAY = 1
+
+
+class ObservationHeader(ctypes.Structure):
+    """User header of an observation sample (`srpo_wire::ObservationHeader`); `count ×
+    obs_dim` floats follow."""
+
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("count", ctypes.c_uint32),
+        ("source_id", ctypes.c_uint64),
+        ("seq", ctypes.c_uint64),
+        ("timestamp_unix_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "srpo.ObservationHeader.v1"
+
+
+class ActionHeader(ctypes.Structure):
+    """User header of an action sample (`srpo_wire::ActionHeader`); `count × act_dim`
+    floats follow."""
+
+    _fields_ = [
+        ("source_id", ctypes.c_uint64),
+        ("seq", ctypes.c_uint64),
+        ("timestamp_unix_ns", ctypes.c_uint64),
+        ("model_version", ctypes.c_uint64),
+        ("server_ns", ctypes.c_uint64),
+        ("status", ctypes.c_uint32),
+        ("count", ctypes.c_uint32),
+        ("act_dim", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "srpo.ActionHeader.v1"
+
+
+def stream_names(obs_topic: str, action_topic: str) -> dict:
+    """The services of a stream (`srpo_wire::StreamNames`)."""
+    return {
+        "obs": obs_topic,
+        "actions": action_topic,
+        "obs_wake": f"{obs_topic}/wake",
+        "actions_wake": f"{action_topic}/wake",
+    }
+
+
 def service_names(base: str) -> dict:
     """The services of one policy endpoint (`srpo_wire::ServiceNames`)."""
     return {
