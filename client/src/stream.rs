@@ -109,6 +109,10 @@ fn dim<H: std::fmt::Debug + ZeroCopySend>(
 }
 
 /// Publishes one source's observations on a streaming server's observation topic.
+///
+/// The samples live in this publisher's shared memory until the server reads them, and
+/// iceoryx2 discards a dropped publisher's unread samples: keep it alive until its last
+/// observations are answered (an estimator that exits right after publishing may lose them).
 pub struct ObservationPublisher {
     // ports before the node: fields drop in order
     publisher: Publisher<ipc::Service, [f32], ObservationHeader>,

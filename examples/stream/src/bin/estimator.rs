@@ -65,6 +65,9 @@ fn main() -> Result<()> {
             }
         }
     }
+    // the server reads the last observations out of this process's shared memory, and a
+    // publisher's unread samples go with it: stay a moment before exiting
+    std::thread::sleep(Duration::from_millis(200));
     println!(
         "{}",
         serde_json::json!({"source": args.source, "published": args.n})
