@@ -110,12 +110,14 @@ fn main() -> ExitCode {
 
 /// Size, alignment and field offsets of the `#[repr(C)]` wire types, and the constants.
 fn wire_layout() -> serde_json::Value {
-    use srpo_wire::{PolicyResponse, RequestHeader};
+    use srpo_wire::{ActionHeader, ObservationHeader, PolicyResponse, RequestHeader};
     use std::mem::{align_of, offset_of, size_of};
     serde_json::json!({
         "protocol_version": srpo_wire::PROTOCOL_VERSION,
         "max_act": srpo_wire::MAX_ACT,
         "max_obs": srpo_wire::MAX_OBS,
+        "max_batch": srpo_wire::MAX_BATCH,
+        "action_replay": srpo_wire::ACTION_REPLAY,
         "attributes": {
             "obs_dim": srpo_wire::attr::OBS_DIM,
             "act_dim": srpo_wire::attr::ACT_DIM,
@@ -147,6 +149,32 @@ fn wire_layout() -> serde_json::Value {
                     "status": offset_of!(PolicyResponse, status),
                     "act_len": offset_of!(PolicyResponse, act_len),
                     "action": offset_of!(PolicyResponse, action),
+                },
+            },
+            "ObservationHeader": {
+                "size": size_of::<ObservationHeader>(),
+                "align": align_of::<ObservationHeader>(),
+                "fields": {
+                    "protocol": offset_of!(ObservationHeader, protocol),
+                    "count": offset_of!(ObservationHeader, count),
+                    "source_id": offset_of!(ObservationHeader, source_id),
+                    "seq": offset_of!(ObservationHeader, seq),
+                    "timestamp_unix_ns": offset_of!(ObservationHeader, timestamp_unix_ns),
+                },
+            },
+            "ActionHeader": {
+                "size": size_of::<ActionHeader>(),
+                "align": align_of::<ActionHeader>(),
+                "fields": {
+                    "source_id": offset_of!(ActionHeader, source_id),
+                    "seq": offset_of!(ActionHeader, seq),
+                    "timestamp_unix_ns": offset_of!(ActionHeader, timestamp_unix_ns),
+                    "model_version": offset_of!(ActionHeader, model_version),
+                    "server_ns": offset_of!(ActionHeader, server_ns),
+                    "status": offset_of!(ActionHeader, status),
+                    "count": offset_of!(ActionHeader, count),
+                    "act_dim": offset_of!(ActionHeader, act_dim),
+                    "flags": offset_of!(ActionHeader, flags),
                 },
             },
         },

@@ -18,7 +18,8 @@ def rust_layout():
 
 def test_ctypes_mirrors_have_the_rust_layout():
     layout = rust_layout()
-    for name, cls in [("RequestHeader", wire.RequestHeader), ("PolicyResponse", wire.PolicyResponse)]:
+    for name, cls in [("RequestHeader", wire.RequestHeader), ("PolicyResponse", wire.PolicyResponse),
+                      ("ObservationHeader", wire.ObservationHeader), ("ActionHeader", wire.ActionHeader)]:
         rust = layout["types"][name]
         assert ctypes.sizeof(cls) == rust["size"], name
         assert ctypes.alignment(cls) == rust["align"], name
@@ -31,6 +32,8 @@ def test_constants_and_status_codes_match():
     assert wire.PROTOCOL_VERSION == layout["protocol_version"]
     assert wire.MAX_ACT == layout["max_act"]
     assert wire.MAX_OBS == layout["max_obs"]
+    assert wire.MAX_BATCH == layout["max_batch"]
+    assert wire.ACTION_REPLAY == layout["action_replay"]
     assert (wire.ATTR_OBS_DIM, wire.ATTR_ACT_DIM, wire.ATTR_PROTOCOL) == (
         layout["attributes"]["obs_dim"], layout["attributes"]["act_dim"], layout["attributes"]["protocol"])
     assert {v: k for k, v in wire.Status.NAMES.items()} == layout["statuses"]
