@@ -52,6 +52,26 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
             assert!(row["transport"].is_string(), "{row}");
         }
     }
+    // the stream path and the batched rows, with their cost per observation
+    for transport in ["iceoryx2 stream spin", "iceoryx2 stream block"] {
+        assert!(
+            rows.iter().any(|r| r["transport"] == transport),
+            "no {transport} row in {text}"
+        );
+    }
+    for k in [8u64, 64] {
+        let batched: Vec<_> = rows.iter().filter(|r| r["batch"] == k).collect();
+        assert_eq!(batched.len(), 3, "batch {k}: {text}");
+        for r in batched {
+            let per = r["p50_us_per_obs"].as_f64().unwrap_or(0.0);
+            let whole = r["p50_us"].as_f64().unwrap_or(0.0);
+            assert!(
+                (per * k as f64 - whole).abs() < 1e-6 * whole.max(1.0),
+                "{r}"
+            );
+        }
+    }
+    assert!(stdout.contains("SRPO batched"), "{stdout}");
     assert_eq!(
         std::fs::read_to_string(out.path().join("report.json"))
             .ok()

@@ -24,7 +24,7 @@ use clap::{Parser, Subcommand};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
-use srpo_client::{ClientOptions, PolicyClient, WaitMode};
+use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
 use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
 use srpo_policy::Policy;
@@ -65,6 +65,10 @@ struct Cli {
     /// Rounds over all variants.
     #[arg(long, default_value_t = 3)]
     rounds: usize,
+    /// Batch sizes K of SRPO's batched rows (K observations per request or stream sample;
+    /// the report gives the cost per observation); `--batches ''` for none.
+    #[arg(long, value_delimiter = ',', default_value = "8,64")]
+    batches: Vec<String>,
     /// Observation sizes (floats) of the transport-only rows; `--sizes ''` for none.
     #[arg(long, value_delimiter = ',', default_value = "17,1024,65536")]
     sizes: Vec<String>,
@@ -333,6 +337,9 @@ enum Transport {
     IoxBlock,
     Uds,
     Tcp,
+    /// Publish an observation, receive the action (`srpo-server --mode stream`).
+    StreamSpin,
+    StreamBlock,
 }
 
 impl Transport {
@@ -343,6 +350,8 @@ impl Transport {
             Transport::IoxBlock => "iceoryx2 block",
             Transport::Uds => "UDS blocking",
             Transport::Tcp => "TCP loopback blocking",
+            Transport::StreamSpin => "iceoryx2 stream spin",
+            Transport::StreamBlock => "iceoryx2 stream block",
         }
     }
 }
@@ -357,6 +366,8 @@ struct Variant {
     adaptive: bool,
     /// Sampler threads.
     threads: usize,
+    /// Observations per request (or stream sample).
+    batch: usize,
 }
 
 impl Variant {
@@ -377,6 +388,15 @@ impl Variant {
     }
 
     fn label(&self, cli: &Cli) -> String {
+        let base = self.base_label(cli);
+        if self.batch > 1 {
+            format!("{base}, batch of {}", self.batch)
+        } else {
+            base
+        }
+    }
+
+    fn base_label(&self, cli: &Cli) -> String {
         let threads = if self.threads == 1 {
             "thread"
         } else {
@@ -512,7 +532,20 @@ fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
         obs,
         adaptive,
         threads,
+        batch: 1,
     };
+    let batches = cli
+        .batches
+        .iter()
+        .filter(|b| !b.trim().is_empty())
+        .map(|b| match b.trim().parse::<usize>() {
+            Ok(k) if (1..=srpo_wire::MAX_BATCH).contains(&k) => Ok(k),
+            _ => Err(anyhow!(
+                "--batches: `{b}` is not 1..={}",
+                srpo_wire::MAX_BATCH
+            )),
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut out = Vec::new();
     for &kind in &kinds {
         if kind == PolicyKind::Srpo {
@@ -521,6 +554,20 @@ fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
             out.push(v(kind, Transport::IoxBlock, true, 1));
             out.push(v(kind, Transport::IoxBlock, false, 1));
             out.push(v(kind, Transport::Uds, false, 1));
+            out.push(v(kind, Transport::StreamSpin, false, 1));
+            out.push(v(kind, Transport::StreamBlock, false, 1));
+            for &k in &batches {
+                for t in [
+                    Transport::InProcess,
+                    Transport::IoxSpin,
+                    Transport::StreamSpin,
+                ] {
+                    out.push(Variant {
+                        batch: k,
+                        ..v(kind, t, false, 1)
+                    });
+                }
+            }
         } else {
             out.push(v(kind, Transport::InProcess, false, 1));
             if threads > 1 {
@@ -547,6 +594,7 @@ fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
                 obs: size,
                 adaptive: false,
                 threads: 1,
+                batch: 1,
             });
         }
     }
@@ -782,10 +830,12 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
         vec![]
     };
     let wait = match v.transport {
-        Transport::IoxSpin => "spin",
+        Transport::IoxSpin | Transport::StreamSpin => "spin",
         _ => "block",
     };
-    let obs: Vec<f32> = (0..v.obs).map(|i| (i as f32 * 0.1).sin()).collect();
+    let obs: Vec<f32> = (0..v.obs * v.batch)
+        .map(|i| (i as f32 * 0.1).sin())
+        .collect();
     let mut hist = new_hist();
     match v.transport {
         Transport::InProcess => unreachable!("handled above"),
@@ -832,17 +882,60 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
             let opts = ctx.client_options(&root, mode, block_spin);
             let result = (|| -> Result<()> {
                 let mut c = PolicyClient::connect(&service, &opts)?;
-                let mut out = [0f32; MAX_ACT];
+                let mut out = vec![0f32; MAX_ACT * v.batch];
+                let mut once = |c: &mut PolicyClient| -> Result<()> {
+                    if v.batch > 1 {
+                        c.act_batch(&obs, &mut out)?;
+                    } else {
+                        c.act_into(&obs, &mut out)?;
+                    }
+                    Ok(())
+                };
                 for _ in 0..warm {
-                    c.act_into(&obs, &mut out)?;
+                    once(&mut c)?;
                 }
                 for _ in 0..n {
                     if !gap.is_zero() {
                         std::thread::sleep(gap);
                     }
                     let t = Instant::now();
-                    c.act_into(&obs, &mut out)?;
+                    once(&mut c)?;
                     hist.saturating_record(t.elapsed().as_nanos() as u64);
+                }
+                Ok(())
+            })();
+            stop(child);
+            result?;
+        }
+        Transport::StreamSpin | Transport::StreamBlock => {
+            let kind = v.policy.unwrap_or(PolicyKind::Srpo);
+            let mut cmd = ctx.server(&service, &root, wait, kind, v.threads);
+            cmd.args(["--mode", "stream", "--block-spin-us", "0"]);
+            if ctx.pin {
+                cmd.args(["--pin-cpu", "1"]);
+            }
+            let child = spawn(cmd)?;
+            let mode = if wait == "spin" {
+                WaitMode::Spin
+            } else {
+                WaitMode::Block
+            };
+            let opts = ctx.client_options(&root, mode, Duration::ZERO);
+            let result = (|| -> Result<()> {
+                let mut sub = ActionSubscriber::connect(&format!("{service}/actions"), &opts)?;
+                let mut publisher =
+                    ObservationPublisher::connect(&format!("{service}/obs"), 1, &opts)?;
+                for i in 0..(warm + n) {
+                    if i >= warm && !gap.is_zero() {
+                        std::thread::sleep(gap);
+                    }
+                    let t = Instant::now();
+                    let seq = publisher.publish(&obs)?;
+                    // a replay for this new subscriber may come first: wait for this one
+                    while sub.receive()?.seq != seq {}
+                    if i >= warm {
+                        hist.saturating_record(t.elapsed().as_nanos() as u64);
+                    }
                 }
                 Ok(())
             })();
@@ -942,17 +1035,17 @@ fn measure_forward(
         ..ActorConfig::default()
     };
     let actor = Actor::prepare(&ctx.model, &config)?;
-    let obs: Vec<f32> = (0..actor.obs_dim())
+    let obs: Vec<f32> = (0..actor.obs_dim() * v.batch)
         .map(|i| (i as f32 * 0.1).sin())
         .collect();
-    let mut out = vec![0f32; actor.act_dim()];
+    let mut out = vec![0f32; actor.act_dim() * v.batch];
     let mut hist = new_hist();
     for i in 0..(warm + n) {
         if i >= warm && !gap.is_zero() {
             std::thread::sleep(gap);
         }
         let t = Instant::now();
-        actor.act(&obs, &mut out).map_err(|e| anyhow!(e))?;
+        actor.act_batch(&obs, &mut out).map_err(|e| anyhow!(e))?;
         if i >= warm {
             hist.saturating_record(t.elapsed().as_nanos() as u64);
         }
@@ -1002,12 +1095,14 @@ fn report(rows: &[Row], quality: &[Quality], cli: &Cli, model: &ModelFile) -> Re
         ));
         json.push(serde_json::json!({
             "policy": v.policy_name(), "path": v.path(), "transport": label, "obs": v.obs,
-            "threads": v.threads,
+            "threads": v.threads, "batch": v.batch,
+            "p50_us_per_obs": us(&r.hist, 0.5) / v.batch as f64,
             "p50_us": us(&r.hist, 0.5), "p99_us": us(&r.hist, 0.99), "p999_us": us(&r.hist, 0.999),
             "n": r.hist.len(),
         }));
     }
     md.push_str(&ratios(&rows));
+    md.push_str(&batch_table(&rows, cli));
     let mut quality_json = Vec::new();
     if !quality.is_empty() {
         md.push_str("\n| policy | environment | return (mean ± std) | episodes | end-to-end p50 µs per step | p99 µs |\n|---|---|---:|---:|---:|---:|\n");
@@ -1064,6 +1159,38 @@ fn report(rows: &[Row], quality: &[Quality], cli: &Cli, model: &ModelFile) -> Re
         cli.out.display()
     );
     Ok(())
+}
+
+/// SRPO's cost per observation against the batch size K, per path.
+fn batch_table(rows: &[&Row], cli: &Cli) -> String {
+    let srpo: Vec<&&Row> = rows
+        .iter()
+        .filter(|r| r.variant.policy == Some(PolicyKind::Srpo))
+        .filter(|r| {
+            r.variant.batch > 1
+                || rows
+                    .iter()
+                    .any(|b| b.variant.batch > 1 && b.variant.transport == r.variant.transport)
+        })
+        .collect();
+    if srpo.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\nSRPO batched: K observations per request or stream sample, one batched evaluation.\n\n| path | transport | K | p50 µs per request | p50 µs per observation |\n|---|---|---:|---:|---:|\n",
+    );
+    for r in srpo {
+        let v = &r.variant;
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.2} | {:.3} |\n",
+            v.path(),
+            v.base_label(cli),
+            v.batch,
+            us(&r.hist, 0.5),
+            us(&r.hist, 0.5) / v.batch as f64
+        ));
+    }
+    md
 }
 
 /// p50 of the first row matching `policy`, `path` and a transport predicate.
