@@ -74,6 +74,22 @@ fn open_topic<H: std::fmt::Debug + ZeroCopySend>(
     }
 }
 
+/// Waits up to `connect_timeout` for `ready` (a server's port on the topic).
+fn wait_for(
+    opts: &ClientOptions,
+    topic: &str,
+    ready: impl Fn() -> bool,
+) -> Result<(), ClientError> {
+    let deadline = Instant::now() + opts.connect_timeout;
+    while !ready() {
+        if Instant::now() >= deadline {
+            return Err(ClientError::ServerGone(topic.to_string()));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(())
+}
+
 fn open_event(
     node: &Node<ipc::Service>,
     name: &str,
@@ -141,6 +157,10 @@ impl ObservationPublisher {
     pub fn connect(topic: &str, source_id: u64, opts: &ClientOptions) -> Result<Self, ClientError> {
         let node = node(opts)?;
         let service = open_topic::<ObservationHeader>(&node, topic, opts)?;
+        // connected means a server takes the observations (it subscribes last when starting)
+        wait_for(opts, topic, || {
+            service.dynamic_config().number_of_subscribers() > 0
+        })?;
         let obs_dim = dim(&service, attr::OBS_DIM)?;
         let publisher = service
             .publisher_builder()
@@ -282,6 +302,9 @@ impl ActionSubscriber {
     pub fn connect(topic: &str, opts: &ClientOptions) -> Result<Self, ClientError> {
         let node = node(opts)?;
         let service = open_topic::<ActionHeader>(&node, topic, opts)?;
+        wait_for(opts, topic, || {
+            service.dynamic_config().number_of_publishers() > 0
+        })?;
         let act_dim = dim(&service, attr::ACT_DIM)?;
         let subscriber = service
             .subscriber_builder()

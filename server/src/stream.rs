@@ -94,6 +94,18 @@ impl Stream {
         };
         let attrs = srpo_wire::policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
         let n = config.max_ports;
+        // the events before the topics: a client that sees a topic finds its event too
+        let event = |s: &str, notifiers: usize, listeners: usize| {
+            node.service_builder(&name(s)?)
+                .event()
+                .max_notifiers(notifiers)
+                .max_listeners(listeners)
+                .max_nodes(n + 4)
+                .open_or_create()
+                .map_err(ipc("opening a stream event"))
+        };
+        let obs_wake_service = event(&names.obs_wake, n, 4)?;
+        let actions_wake_service = event(&names.actions_wake, 4, n)?;
         let obs_service = node
             .service_builder(&name(&names.obs)?)
             .publish_subscribe::<[f32]>()
@@ -117,17 +129,6 @@ impl Stream {
             .max_nodes(n + 4)
             .open_or_create_with_attributes(&attrs)
             .map_err(ipc("opening the action topic"))?;
-        let event = |s: &str, notifiers: usize, listeners: usize| {
-            node.service_builder(&name(s)?)
-                .event()
-                .max_notifiers(notifiers)
-                .max_listeners(listeners)
-                .max_nodes(n + 4)
-                .open_or_create()
-                .map_err(ipc("opening a stream event"))
-        };
-        let obs_wake_service = event(&names.obs_wake, n, 4)?;
-        let actions_wake_service = event(&names.actions_wake, 4, n)?;
         let wake_subscribers = actions_wake_service
             .notifier_builder()
             .create()
@@ -137,6 +138,7 @@ impl Stream {
             .initial_max_slice_len(MAX_BATCH * act_dim)
             .create()
             .map_err(ipc("creating the action publisher"))?;
+        // the observation subscriber last: a publisher that sees it finds everything else
         let subscriber = obs_service
             .subscriber_builder()
             .create()

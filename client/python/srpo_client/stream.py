@@ -61,6 +61,15 @@ def _dims(svc) -> Dict[str, str]:
     return attrs
 
 
+def _wait_for(ready, topic: str, connect_timeout: float):
+    """Waits for a server's port on the topic (connected means served)."""
+    deadline = time.monotonic() + connect_timeout
+    while not ready():
+        if time.monotonic() >= deadline:
+            raise errors.ServerGone(f"no streaming server on topic {topic!r}")
+        time.sleep(0.005)
+
+
 def _event(node, name: str):
     try:
         return node.service_builder(iox2.ServiceName.new(name)).event().open()
@@ -87,6 +96,7 @@ class ObservationPublisher:
         self._node = _node(domain, iox_root)
         try:
             self._svc = _open_topic(self._node, topic, ObservationHeader, connect_timeout)
+            _wait_for(lambda: self._svc.dynamic_config.number_of_subscribers > 0, topic, connect_timeout)
             self.obs_dim = int(_dims(self._svc)[ATTR_OBS_DIM])
             self._pub = (
                 self._svc.publisher_builder()
@@ -189,6 +199,7 @@ class ActionSubscriber:
         self._listener = None
         try:
             self._svc = _open_topic(self._node, topic, ActionHeader, connect_timeout)
+            _wait_for(lambda: self._svc.dynamic_config.number_of_publishers > 0, topic, connect_timeout)
             self.act_dim = int(_dims(self._svc)[ATTR_ACT_DIM])
             self._sub = self._svc.subscriber_builder().create()
             if wait == "block":
