@@ -384,6 +384,110 @@ fn mutations(name: &str, base: &[u8], rng: &mut Rng, every_truncation: bool) -> 
     out
 }
 
+/// `base` with its JSON header rewritten by `edit` (the data section kept as it is).
+fn with_header(base: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+    let n = header_len(base);
+    let mut header: serde_json::Value =
+        serde_json::from_slice(&base[8..8 + n]).unwrap_or_else(|e| panic!("{e}"));
+    edit(&mut header);
+    let mut json = serde_json::to_vec(&header).unwrap_or_else(|e| panic!("{e}"));
+    while json.len() % 8 != 0 {
+        json.push(b' ');
+    }
+    let mut out = (json.len() as u64).to_le_bytes().to_vec();
+    out.extend(json);
+    out.extend(&base[8 + n..]);
+    out
+}
+
+/// The tensors of a header, sorted by where their data starts.
+fn by_offset(h: &serde_json::Value) -> Vec<String> {
+    let mut names: Vec<(u64, String)> = h
+        .as_object()
+        .map(|o| {
+            o.iter()
+                .filter(|(k, _)| *k != "__metadata__")
+                .map(|(k, v)| (v["data_offsets"][0].as_u64().unwrap_or(0), k.clone()))
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    names.into_iter().map(|(_, k)| k).collect()
+}
+
+/// Lies about where the tensors are: overlapping, reversed, out-of-range and holed offsets,
+/// zero-size tensors in place of real ones and beside them.
+fn layout_lies(name: &str, base: &[u8]) -> Vec<Case> {
+    let mut out = Vec::new();
+    let edit = |f: &dyn Fn(&mut serde_json::Value, &[String])| {
+        with_header(base, |h| {
+            let order = by_offset(h);
+            f(h, &order)
+        })
+    };
+    out.push(case(
+        format!("{name}: second tensor overlaps the first"),
+        edit(&|h, o| h[&o[1]]["data_offsets"] = h[&o[0]]["data_offsets"].clone()),
+        any(),
+    ));
+    out.push(case(
+        format!("{name}: two tensors half overlapping"),
+        edit(&|h, o| {
+            let (b, e) = (
+                h[&o[1]]["data_offsets"][0].as_u64().unwrap_or(0),
+                h[&o[1]]["data_offsets"][1].as_u64().unwrap_or(0),
+            );
+            h[&o[1]]["data_offsets"] = serde_json::json!([b - 4, e - 4]);
+        }),
+        any(),
+    ));
+    out.push(case(
+        format!("{name}: begin after end"),
+        edit(&|h, o| {
+            let d = h[&o[0]]["data_offsets"].clone();
+            h[&o[0]]["data_offsets"] = serde_json::json!([d[1], d[0]]);
+        }),
+        any(),
+    ));
+    out.push(case(
+        format!("{name}: last tensor ends past the data"),
+        edit(&|h, o| {
+            let last = &o[o.len() - 1];
+            let b = h[last]["data_offsets"][0].as_u64().unwrap_or(0);
+            h[last]["data_offsets"] = serde_json::json!([b, u64::MAX]);
+        }),
+        any(),
+    ));
+    out.push(case(
+        format!("{name}: a hole between two tensors"),
+        edit(&|h, o| {
+            for t in &o[1..] {
+                let d = &h[t]["data_offsets"];
+                let (b, e) = (d[0].as_u64().unwrap_or(0), d[1].as_u64().unwrap_or(0));
+                h[t]["data_offsets"] = serde_json::json!([b + 4, e + 4]);
+            }
+        }),
+        any(),
+    ));
+    let (tensors, meta) = explode(base);
+    let mut zero = tensors.clone();
+    zero[0].2 = vec![0];
+    zero[0].3.clear();
+    out.push(case(
+        format!("{name}: {} as a zero-size tensor", zero[0].0),
+        raw_safetensors(&zero, &meta),
+        any(),
+    ));
+    let mut extra = tensors.clone();
+    extra.push(("empty".into(), Dtype::F32, vec![0, 4], Vec::new()));
+    out.push(case(
+        format!("{name}: an extra zero-size tensor"),
+        raw_safetensors(&extra, &meta),
+        any(),
+    ));
+    out
+}
+
 fn polyglots(rng: &mut Rng) -> Vec<Case> {
     let mut out = Vec::new();
     for n in [0usize, 1, 7, 8, 9, 64, 4096] {
@@ -423,6 +527,7 @@ fn every_hostile_file_is_a_typed_error_within_a_memory_bound() {
     }
     let mut cases = mutations("tiny", &tiny, &mut rng, true);
     cases.extend(mutations("hopper", &hopper, &mut rng, false));
+    cases.extend(layout_lies("tiny", &tiny));
     cases.extend(polyglots(&mut rng));
     assert!(cases.len() >= 200, "only {} cases", cases.len());
 
