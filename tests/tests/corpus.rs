@@ -391,7 +391,7 @@ fn with_header(base: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8
         serde_json::from_slice(&base[8..8 + n]).unwrap_or_else(|e| panic!("{e}"));
     edit(&mut header);
     let mut json = serde_json::to_vec(&header).unwrap_or_else(|e| panic!("{e}"));
-    while json.len() % 8 != 0 {
+    while !json.len().is_multiple_of(8) {
         json.push(b' ');
     }
     let mut out = (json.len() as u64).to_le_bytes().to_vec();
