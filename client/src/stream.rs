@@ -305,7 +305,12 @@ impl ActionSubscriber {
         wait_for(opts, topic, || {
             service.dynamic_config().number_of_publishers() > 0
         })?;
-        let act_dim = dim(&service, attr::ACT_DIM)?;
+        // a topic bridged from another host (the Zenoh link) has the type names, which carry
+        // the protocol version, but not the attributes: the width comes with each sample
+        let act_dim = match dim(&service, attr::ACT_DIM) {
+            Err(ClientError::Protocol { found }) if found.is_empty() => 0,
+            other => other?,
+        };
         let subscriber = service
             .subscriber_builder()
             .create()
@@ -331,7 +336,7 @@ impl ActionSubscriber {
         })
     }
 
-    /// Width of one action.
+    /// Width of one action (0 until the first sample on a topic bridged without attributes).
     pub fn act_dim(&self) -> usize {
         self.act_dim
     }
@@ -350,6 +355,9 @@ impl ActionSubscriber {
                 return Ok(None);
             };
             let h = *sample.user_header();
+            if self.act_dim == 0 {
+                self.act_dim = h.act_dim as usize;
+            }
             let replay = h.flags & ACTION_REPLAY != 0;
             let last = self.seen.get(&h.source_id).copied();
             if replay && last.is_some_and(|l| h.seq <= l) {

@@ -52,8 +52,11 @@ def _open_topic(node, topic: str, header, connect_timeout: float):
             time.sleep(0.01)
 
 
-def _dims(svc) -> Dict[str, str]:
+def _dims(svc, bridged_ok: bool = False) -> Dict[str, str]:
     attrs = {a.key.to_string(): a.value.to_string() for a in svc.attributes.values}
+    if bridged_ok and not attrs:
+        # bridged from another host (the Zenoh link): type names, no attributes
+        return attrs
     if attrs.get(ATTR_PROTOCOL) != str(PROTOCOL_VERSION):
         raise errors.ProtocolMismatch(
             f"the server speaks protocol {attrs.get(ATTR_PROTOCOL)!r}, this client {PROTOCOL_VERSION}"
@@ -200,7 +203,7 @@ class ActionSubscriber:
         try:
             self._svc = _open_topic(self._node, topic, ActionHeader, connect_timeout)
             _wait_for(lambda: self._svc.dynamic_config.number_of_publishers > 0, topic, connect_timeout)
-            self.act_dim = int(_dims(self._svc)[ATTR_ACT_DIM])
+            self.act_dim = int(_dims(self._svc, bridged_ok=True).get(ATTR_ACT_DIM, 0))
             self._sub = self._svc.subscriber_builder().create()
             if wait == "block":
                 self._listener = _event(self._node, f"{topic}/wake").listener_builder().create()
@@ -217,6 +220,7 @@ class ActionSubscriber:
             if sample is None:
                 return None
             h = ActionHeader.from_buffer_copy(sample.user_header().contents)
+            self.act_dim = self.act_dim or int(h.act_dim)
             n = h.count * h.act_dim
             values = np.zeros(n, dtype=np.float32)
             if n:
