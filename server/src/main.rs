@@ -20,6 +20,11 @@ use srpo_server::{ActorConfig, Config, PolicyKind, StreamConfig, WaitMode};
 /// unknown protocol, expired deadline) get an error status; the server never stops on bad
 /// input. Logs go to stderr (RUST_LOG=debug shows every rejected request).
 ///
+/// --mode stream also serves topics: observations published on --obs-topic (with a source id
+/// and sequence number, up to 64 per sample) are answered on --action-topic; a late
+/// subscriber gets each source's last action. Batched requests (up to 64 observations) are
+/// always served on SERVICE/batch.
+///
 /// --policy chooses what answers: SRPO's deterministic policy (one small MLP forward, the
 /// default), or a diffusion-sampling baseline over the file's behaviour model and critic —
 /// idql (DDPM T=5, N=64, argmax of min twin-Q), sfbc (DPM-Solver-3, 15 evaluations, N=32,
