@@ -45,6 +45,23 @@ pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
     path
 }
 
+/// Imports the hopper fixture policy into `models` with the real `srpo-model import` (as a
+/// user would), as version 1.
+pub fn import_hopper(models: &Path) {
+    let out = Command::new(cargo_bin("srpo-model-cli", "srpo-model"))
+        .arg("import")
+        .arg(crate::hopper_dir().join("policy_hopper_seed0.pth"))
+        .arg("--out")
+        .arg(models)
+        .output()
+        .unwrap_or_else(|e| panic!("srpo-model import: {e}"));
+    assert!(
+        out.status.success(),
+        "srpo-model import: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// A private iceoryx2 domain and root directory: tests never see each other's services.
 #[derive(Debug)]
 pub struct IoxEnv {

@@ -46,22 +46,41 @@ fn close(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-6)
 }
 
+/// A streaming server on a fresh directory holding `version`; dropped last to first.
+struct Rig {
+    _server: srpo_tests::procs::Proc,
+    _logs: tempfile::TempDir,
+    models: tempfile::TempDir,
+    env: IoxEnv,
+}
+
+fn rig(tag: &str, service: &str, wait: &str, version: u64) -> Rig {
+    let env = IoxEnv::new(tag);
+    let models = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let logs = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    write(models.path(), version);
+    let server = start_server_with(
+        &env,
+        models.path(),
+        service,
+        wait,
+        &["--mode", "stream"],
+        &logs.path().join("server.log"),
+    );
+    Rig {
+        _server: server,
+        _logs: logs,
+        models,
+        env,
+    }
+}
+
 #[test]
 fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right() {
     const SOURCES: u64 = 3;
     const N: usize = 10_000;
-    let env = IoxEnv::new("stream");
-    let models = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    let logs = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    write(models.path(), 1);
-    let _server = start_server_with(
-        &env,
-        models.path(),
-        "st",
-        "block",
-        &["--mode", "stream"],
-        &logs.path().join("server.log"),
-    );
+    let r = rig("stream", "st", "block", 1);
+    let (env, models) = (&r.env, &r.models);
     let obs: Arc<Vec<Vec<Vec<f32>>>> = Arc::new(
         (1..=SOURCES)
             .map(|s| {
@@ -70,11 +89,11 @@ fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right(
             })
             .collect(),
     );
-    let mut sub = ActionSubscriber::connect("st/actions", &opts(&env, WaitMode::Spin))
+    let mut sub = ActionSubscriber::connect("st/actions", &opts(env, WaitMode::Spin))
         .unwrap_or_else(|e| panic!("{e}"));
     let publishers: Vec<_> = (1..=SOURCES)
         .map(|s| {
-            let (obs, o) = (obs.clone(), opts(&env, WaitMode::Block));
+            let (obs, o) = (obs.clone(), opts(env, WaitMode::Block));
             std::thread::spawn(move || {
                 let mut p = ObservationPublisher::connect("st/obs", s, &o)
                     .unwrap_or_else(|e| panic!("{e}"));
@@ -126,24 +145,14 @@ fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right(
 
 #[test]
 fn batches_of_one_eight_and_sixty_four_in_both_modes_equal_the_forward() {
-    let env = IoxEnv::new("batch");
-    let models = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    let logs = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    write(models.path(), 4);
-    let _server = start_server_with(
-        &env,
-        models.path(),
-        "bt",
-        "spin",
-        &["--mode", "stream"],
-        &logs.path().join("server.log"),
-    );
+    let r = rig("batch", "bt", "spin", 4);
+    let (env, models) = (&r.env, &r.models);
     let policy = &policies(models.path())[&4];
     let mut client =
-        PolicyClient::connect("bt", &opts(&env, WaitMode::Spin)).unwrap_or_else(|e| panic!("{e}"));
-    let mut sub = ActionSubscriber::connect("bt/actions", &opts(&env, WaitMode::Block))
+        PolicyClient::connect("bt", &opts(env, WaitMode::Spin)).unwrap_or_else(|e| panic!("{e}"));
+    let mut sub = ActionSubscriber::connect("bt/actions", &opts(env, WaitMode::Block))
         .unwrap_or_else(|e| panic!("{e}"));
-    let mut publisher = ObservationPublisher::connect("bt/obs", 9, &opts(&env, WaitMode::Block))
+    let mut publisher = ObservationPublisher::connect("bt/obs", 9, &opts(env, WaitMode::Block))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut rng = Rng(77);
     for k in [1usize, 8, 64] {
@@ -180,26 +189,16 @@ fn batches_of_one_eight_and_sixty_four_in_both_modes_equal_the_forward() {
 
 #[test]
 fn a_late_subscriber_gets_the_last_action_of_every_source() {
-    let env = IoxEnv::new("late");
-    let models = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    let logs = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    write(models.path(), 1);
-    let _server = start_server_with(
-        &env,
-        models.path(),
-        "lt",
-        "block",
-        &["--mode", "stream"],
-        &logs.path().join("server.log"),
-    );
-    let mut early = ActionSubscriber::connect("lt/actions", &opts(&env, WaitMode::Block))
+    let r = rig("late", "lt", "block", 1);
+    let env = &r.env;
+    let mut early = ActionSubscriber::connect("lt/actions", &opts(env, WaitMode::Block))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut rng = Rng(5);
     // publishers stay alive until their observations are answered: a publisher's unread
     // samples go with it
     let mut publishers = Vec::new();
     for source in [11u64, 12, 13] {
-        let mut p = ObservationPublisher::connect("lt/obs", source, &opts(&env, WaitMode::Block))
+        let mut p = ObservationPublisher::connect("lt/obs", source, &opts(env, WaitMode::Block))
             .unwrap_or_else(|e| panic!("{e}"));
         for _ in 0..5 {
             p.publish(&rng.vec(DIMS[0], 1.0))
@@ -210,7 +209,7 @@ fn a_late_subscriber_gets_the_last_action_of_every_source() {
     for _ in 0..15 {
         early.receive().unwrap_or_else(|e| panic!("{e}"));
     }
-    let mut late = ActionSubscriber::connect("lt/actions", &opts(&env, WaitMode::Block))
+    let mut late = ActionSubscriber::connect("lt/actions", &opts(env, WaitMode::Block))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut replays: Vec<(u64, u64)> = (0..3)
         .map(|_| {

@@ -80,10 +80,36 @@ def _event(node, name: str):
         raise errors.ServerGone(f"event {name!r} not there") from e
 
 
-class ObservationPublisher:
+class _Endpoint:
+    """Ports released newest first, then the node (idempotent); a context manager."""
+
+    _PORTS: tuple = ()
+
+    def close(self):
+        for name in self._PORTS:
+            port = getattr(self, name, None)
+            if port is not None:
+                try:
+                    port.delete()
+                except Exception:  # noqa: BLE001 - already gone
+                    pass
+                setattr(self, name, None)
+        self._node = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+class ObservationPublisher(_Endpoint):
     """Publishes one source's observations: `publish(obs) -> seq`. `obs` is one observation
     or a `[count, obs_dim]` batch (count ≤ 64). A full server buffer is retried until
     `timeout` (then `Timeout`); no subscribing server is `ServerGone`."""
+
+    _PORTS = ("_wake", "_pub")
 
     def __init__(
         self,
@@ -146,23 +172,6 @@ class ObservationPublisher:
             self._wake.notify()
         return self.seq
 
-    def close(self):
-        for name in ("_wake", "_pub"):
-            port = getattr(self, name, None)
-            if port is not None:
-                try:
-                    port.delete()
-                except Exception:  # noqa: BLE001 - already gone
-                    pass
-                setattr(self, name, None)
-        self._node = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
 
 
 @dataclass
@@ -181,10 +190,12 @@ class StreamAction:
     replay: bool
 
 
-class ActionSubscriber:
+class ActionSubscriber(_Endpoint):
     """Receives the actions a streaming server publishes: `receive() -> StreamAction`
     (waits up to `timeout`, spinning or sleeping on the server's wake-up event). Replays of
     actions already seen are skipped; `gaps` counts sequence numbers a source skipped."""
+
+    _PORTS = ("_listener", "_sub")
 
     def __init__(
         self,
@@ -257,23 +268,6 @@ class ActionSubscriber:
             if self._listener is not None:
                 self._listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.05)))
 
-    def close(self):
-        for name in ("_listener", "_sub"):
-            port = getattr(self, name, None)
-            if port is not None:
-                try:
-                    port.delete()
-                except Exception:  # noqa: BLE001 - already gone
-                    pass
-                setattr(self, name, None)
-        self._node = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
 
 
 __all__ = ["ObservationPublisher", "ActionSubscriber", "StreamAction", "Status"]

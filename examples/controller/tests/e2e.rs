@@ -10,18 +10,7 @@ fn controller_runs_its_loop_against_a_real_server() {
     let env = IoxEnv::new("ctl");
     let models = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let logs = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    let import = Command::new(srpo_tests::procs::cargo_bin("srpo-model-cli", "srpo-model"))
-        .arg("import")
-        .arg(srpo_tests::hopper_dir().join("policy_hopper_seed0.pth"))
-        .arg("--out")
-        .arg(models.path())
-        .output()
-        .unwrap_or_else(|e| panic!("{e}"));
-    assert!(
-        import.status.success(),
-        "{}",
-        String::from_utf8_lossy(&import.stderr)
-    );
+    srpo_tests::procs::import_hopper(models.path());
     let _server = start_server(
         &env,
         models.path(),

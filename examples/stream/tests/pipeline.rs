@@ -3,25 +3,14 @@
 use std::process::Command;
 use std::time::Duration;
 
-use srpo_tests::procs::{IoxEnv, Proc, cargo_bin, start_server_with};
+use srpo_tests::procs::{IoxEnv, Proc, start_server_with};
 
 #[test]
 fn two_estimators_and_a_driver_through_a_streaming_server() {
     let env = IoxEnv::new("pipe");
     let models = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let logs = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    let import = Command::new(cargo_bin("srpo-model-cli", "srpo-model"))
-        .arg("import")
-        .arg(srpo_tests::hopper_dir().join("policy_hopper_seed0.pth"))
-        .arg("--out")
-        .arg(models.path())
-        .output()
-        .unwrap_or_else(|e| panic!("{e}"));
-    assert!(
-        import.status.success(),
-        "{}",
-        String::from_utf8_lossy(&import.stderr)
-    );
+    srpo_tests::procs::import_hopper(models.path());
     let _server = start_server_with(
         &env,
         models.path(),
