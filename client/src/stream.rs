@@ -284,6 +284,7 @@ pub struct ActionSubscriber {
     seen: HashMap<u64, u64>,
     gaps: u64,
     timeout: Duration,
+    block_spin: Duration,
 }
 
 impl std::fmt::Debug for ActionSubscriber {
@@ -333,6 +334,7 @@ impl ActionSubscriber {
             seen: HashMap::new(),
             gaps: 0,
             timeout: opts.timeout,
+            block_spin: opts.block_spin,
         })
     }
 
@@ -384,8 +386,9 @@ impl ActionSubscriber {
         }
     }
 
-    /// Waits (spinning or sleeping, as the options said) up to the timeout for the next
-    /// action sample.
+    /// Waits up to the timeout for the next action sample: spinning, or in block mode polling
+    /// `block_spin` first (an answer to an observation just published usually arrives within
+    /// microseconds; a sleep costs a wake-up), then sleeping on the server's event.
     pub fn receive(&mut self) -> Result<StreamAction, ClientError> {
         let start = Instant::now();
         loop {
@@ -397,6 +400,7 @@ impl ActionSubscriber {
                 return Err(ClientError::Timeout(self.timeout));
             }
             match &self.listener {
+                Some(_) if start.elapsed() < self.block_spin => core::hint::spin_loop(),
                 Some(l) => {
                     l.timed_wait(|_| {}, left.min(Duration::from_millis(50)))
                         .map_err(ipc("waiting"))?;

@@ -81,8 +81,7 @@ impl State {
             }
         };
         let t0 = Instant::now();
-        self.request_gap = t0.duration_since(self.last_request);
-        self.last_request = t0;
+        self.arrived(t0);
         let header = *active.user_header();
         let obs: &[f32] = active.payload();
         let served = self.registry.current();
@@ -138,6 +137,13 @@ impl State {
         true
     }
 
+    /// Notes a request's arrival: the gap to the previous one decides whether block mode
+    /// keeps polling after an answer.
+    fn arrived(&mut self, t: Instant) {
+        self.request_gap = t.duration_since(self.last_request);
+        self.last_request = t;
+    }
+
     /// Answers one batched request if one is waiting; returns whether it did.
     fn serve_batch_one(&mut self) -> bool {
         let active = match self.batch_server.receive() {
@@ -149,6 +155,7 @@ impl State {
             }
         };
         let t0 = Instant::now();
+        self.arrived(t0);
         let h = *active.user_header();
         let obs: &[f32] = active.payload();
         let count = h.count as usize;
@@ -202,7 +209,11 @@ impl State {
             self.notify_clients();
         }
         if let Some(stream) = &mut self.stream {
-            n += stream.serve_all(&self.registry, &mut self.stats);
+            let samples = stream.serve_all(&self.registry, &mut self.stats);
+            if samples > 0 {
+                self.arrived(Instant::now());
+                n += samples;
+            }
         }
         n
     }

@@ -55,7 +55,9 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
     // the stream path and the batched rows, with their cost per observation
     for transport in ["iceoryx2 stream spin", "iceoryx2 stream block"] {
         assert!(
-            rows.iter().any(|r| r["transport"] == transport),
+            rows.iter().any(|r| r["transport"]
+                .as_str()
+                .is_some_and(|t| t.starts_with(transport))),
             "no {transport} row in {text}"
         );
     }

@@ -407,11 +407,20 @@ impl Variant {
                 format!("in-process, {} {threads}", self.threads)
             }
             (Transport::Uds, Some(_)) => "UDS blocking + same forward".into(),
-            (Transport::IoxBlock, Some(PolicyKind::Srpo)) if self.adaptive => format!(
-                "iceoryx2 block, polling window: server {} µs, client {} µs",
-                cli.server_block_spin_us, cli.client_block_spin_us
-            ),
+            (Transport::IoxBlock | Transport::StreamBlock, Some(PolicyKind::Srpo))
+                if self.adaptive =>
+            {
+                format!(
+                    "{}, polling window: server {} µs, client {} µs",
+                    self.transport.name(),
+                    cli.server_block_spin_us,
+                    cli.client_block_spin_us
+                )
+            }
             (Transport::IoxBlock, Some(PolicyKind::Srpo)) => "iceoryx2 block, no spin".into(),
+            (Transport::StreamBlock, Some(PolicyKind::Srpo)) => {
+                "iceoryx2 stream block, no spin".into()
+            }
             (t, Some(PolicyKind::Sampler(_))) => {
                 format!("{}, {} {threads}", t.name(), self.threads)
             }
@@ -555,6 +564,7 @@ fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
             out.push(v(kind, Transport::IoxBlock, false, 1));
             out.push(v(kind, Transport::Uds, false, 1));
             out.push(v(kind, Transport::StreamSpin, false, 1));
+            out.push(v(kind, Transport::StreamBlock, true, 1));
             out.push(v(kind, Transport::StreamBlock, false, 1));
             for &k in &batches {
                 for t in [
@@ -909,8 +919,18 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
         }
         Transport::StreamSpin | Transport::StreamBlock => {
             let kind = v.policy.unwrap_or(PolicyKind::Srpo);
+            let (server_spin, client_spin) = if v.adaptive {
+                (cli.server_block_spin_us, cli.client_block_spin_us)
+            } else {
+                (0, 0)
+            };
             let mut cmd = ctx.server(&service, &root, wait, kind, v.threads);
-            cmd.args(["--mode", "stream", "--block-spin-us", "0"]);
+            cmd.args([
+                "--mode",
+                "stream",
+                "--block-spin-us",
+                &server_spin.to_string(),
+            ]);
             if ctx.pin {
                 cmd.args(["--pin-cpu", "1"]);
             }
@@ -920,7 +940,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
             } else {
                 WaitMode::Block
             };
-            let opts = ctx.client_options(&root, mode, Duration::ZERO);
+            let opts = ctx.client_options(&root, mode, Duration::from_micros(client_spin));
             let result = (|| -> Result<()> {
                 let mut sub = ActionSubscriber::connect(&format!("{service}/actions"), &opts)?;
                 let mut publisher =
@@ -1272,7 +1292,10 @@ fn plots(rows: &[&Row], cli: &Cli) -> Result<()> {
         )?;
     }
     let mut bars = Vec::new();
-    for r in rows.iter().filter(|r| r.variant.policy.is_some()) {
+    for r in rows
+        .iter()
+        .filter(|r| r.variant.policy.is_some() && r.variant.batch == 1)
+    {
         let v = &r.variant;
         // one forward and one end-to-end bar per kind: the most threads, iceoryx2 block
         let keep = match v.transport {
