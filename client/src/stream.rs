@@ -29,11 +29,6 @@ use srpo_wire::{
 
 use crate::{ClientError, ClientOptions, ipc};
 
-/// The topic's companion event name (`TOPIC/wake`).
-fn wake_name(topic: &str) -> String {
-    StreamNames::new(topic, topic).obs_wake
-}
-
 fn node(opts: &ClientOptions) -> Result<Node<ipc::Service>, ClientError> {
     let iox = iceoryx_config(opts.domain.as_deref(), opts.iox_root.as_deref())
         .map_err(ClientError::Ipc)?;
@@ -170,7 +165,7 @@ impl ObservationPublisher {
             )
             .create()
             .map_err(ipc("creating the observation publisher"))?;
-        let wake_service = open_event(&node, &wake_name(topic))?;
+        let wake_service = open_event(&node, &StreamNames::wake(topic))?;
         let wake = wake_service
             .notifier_builder()
             .create()
@@ -319,7 +314,7 @@ impl ActionSubscriber {
         let listener = match opts.wait {
             WaitMode::Spin => None,
             WaitMode::Block => Some(
-                open_event(&node, &wake_name(topic))?
+                open_event(&node, &StreamNames::wake(topic))?
                     .listener_builder()
                     .create()
                     .map_err(ipc("creating the listener"))?,

@@ -5,42 +5,56 @@ use srpo_wire::{PROTOCOL_VERSION, Status, unix_now_ns};
 
 use crate::actor::Actor;
 
-/// Checks a request of `count` observations (`obs` holds `count × obs_dim` values) before
-/// the actor sees it.
-pub(crate) fn validate(
-    protocol: u32,
-    obs: &[f32],
-    count: usize,
-    obs_dim: usize,
-    deadline_unix_ns: u64,
-) -> Result<(), Status> {
-    if protocol != PROTOCOL_VERSION {
-        Err(Status::BadProtocol)
-    } else if count == 0 || obs.len() != count * obs_dim {
-        Err(Status::WrongObsLen)
-    } else if !obs.iter().all(|v| v.is_finite()) {
-        Err(Status::NonFinite)
-    } else if deadline_unix_ns != 0 && unix_now_ns() > deadline_unix_ns {
-        Err(Status::DeadlineExpired)
-    } else {
-        Ok(())
-    }
+/// The header fields every request kind carries.
+pub(crate) struct Request {
+    pub protocol: u32,
+    /// Observations in the payload.
+    pub count: usize,
+    /// 0: none.
+    pub deadline_unix_ns: u64,
+    pub seq: u64,
 }
 
-/// Computes the actions of validated observations into `actions` (`count × act_dim`).
-pub(crate) fn compute(actor: &Actor, obs: &[f32], actions: &mut [f32], seq: u64) -> Status {
-    match actor.act_batch(obs, actions) {
-        Ok(()) if actions.iter().all(|v| v.is_finite()) => Status::Ok,
-        // finite but huge inputs (say 3e38) overflow inside the network: a NaN action must
-        // never reach a motor as an answer
-        Ok(()) => {
-            actions.fill(0.0);
-            Status::NonFinite
+/// Checks `r` and its observations (`count × obs_dim` values), then computes the actions into
+/// the front of `buf`, which has room for as many actions as a request may carry (one, or
+/// `MAX_BATCH`). Returns the status and how many values of `buf` are the answer (0 unless
+/// `Ok`).
+pub(crate) fn answer(actor: &Actor, r: &Request, obs: &[f32], buf: &mut [f32]) -> (Status, usize) {
+    let (obs_dim, act_dim) = (actor.obs_dim(), actor.act_dim());
+    let status = if r.protocol != PROTOCOL_VERSION {
+        Status::BadProtocol
+    } else if r.count == 0 || r.count * act_dim > buf.len() || obs.len() != r.count * obs_dim {
+        Status::WrongObsLen
+    } else if !obs.iter().all(|v| v.is_finite()) {
+        Status::NonFinite
+    } else if r.deadline_unix_ns != 0 && unix_now_ns() > r.deadline_unix_ns {
+        Status::DeadlineExpired
+    } else {
+        let actions = &mut buf[..r.count * act_dim];
+        match actor.act_batch(obs, actions) {
+            Ok(()) if actions.iter().all(|v| v.is_finite()) => {
+                return (Status::Ok, actions.len());
+            }
+            // finite but huge inputs (say 3e38) overflow inside the network: a NaN action
+            // must never reach a motor as an answer
+            Ok(()) => Status::NonFinite,
+            // sizes were checked: this is a bug, reported and survived
+            Err(e) => {
+                tracing::error!(seq = r.seq, error = %e, "computing the action failed");
+                Status::Internal
+            }
         }
-        // sizes were checked: this is a bug, reported and survived
+    };
+    (status, 0)
+}
+
+/// The item of a port's `receive`, or `None` (nothing waiting; a failure is logged).
+pub(crate) fn received<T, E: std::fmt::Debug>(r: Result<Option<T>, E>, what: &str) -> Option<T> {
+    match r {
+        Ok(item) => item,
         Err(e) => {
-            tracing::error!(seq, error = %e, "computing the action failed");
-            Status::Internal
+            tracing::warn!(error = ?e, "receiving {what} failed");
+            None
         }
     }
 }

@@ -16,6 +16,7 @@ use srpo_wire::{
     policy_attributes,
 };
 
+use crate::answer::{Request, answer, received};
 use crate::registry::Registry;
 use crate::stats::Stats;
 use crate::{Config, ServeError};
@@ -72,13 +73,8 @@ struct State {
 impl State {
     /// Answers one policy request if one is waiting; returns whether it did.
     fn serve_one(&mut self) -> bool {
-        let active = match self.server.receive() {
-            Ok(Some(a)) => a,
-            Ok(None) => return false,
-            Err(e) => {
-                tracing::warn!(error = ?e, "receiving a request failed");
-                return false;
-            }
+        let Some(active) = received(self.server.receive(), "a request") else {
+            return false;
         };
         let t0 = Instant::now();
         self.arrived(t0);
@@ -90,23 +86,15 @@ impl State {
             model_version: served.version,
             ..PolicyResponse::default()
         };
-        let status = match crate::answer::validate(
-            header.protocol,
-            obs,
-            1,
-            self.obs_dim,
-            header.deadline_unix_ns,
-        ) {
-            Err(s) => s,
-            Ok(()) => {
-                let action = &mut response.action[..self.act_dim];
-                let s = crate::answer::compute(&served.actor, obs, action, header.seq);
-                if s == Status::Ok {
-                    response.act_len = self.act_dim as u32;
-                }
-                s
-            }
+        let request = Request {
+            protocol: header.protocol,
+            count: 1,
+            deadline_unix_ns: header.deadline_unix_ns,
+            seq: header.seq,
         };
+        let action = &mut response.action[..self.act_dim];
+        let (status, len) = answer(&served.actor, &request, obs, action);
+        response.act_len = len as u32;
         if status != Status::Ok {
             tracing::debug!(
                 seq = header.seq,
@@ -146,37 +134,21 @@ impl State {
 
     /// Answers one batched request if one is waiting; returns whether it did.
     fn serve_batch_one(&mut self) -> bool {
-        let active = match self.batch_server.receive() {
-            Ok(Some(a)) => a,
-            Ok(None) => return false,
-            Err(e) => {
-                tracing::warn!(error = ?e, "receiving a batched request failed");
-                return false;
-            }
+        let Some(active) = received(self.batch_server.receive(), "a batched request") else {
+            return false;
         };
         let t0 = Instant::now();
         self.arrived(t0);
         let h = *active.user_header();
         let obs: &[f32] = active.payload();
-        let count = h.count as usize;
         let served = self.registry.current();
-        let status = match (count <= MAX_BATCH)
-            .then_some(())
-            .ok_or(Status::WrongObsLen)
-            .and_then(|()| {
-                crate::answer::validate(h.protocol, obs, count, self.obs_dim, h.deadline_unix_ns)
-            }) {
-            Err(s) => s,
-            Ok(()) => {
-                let out = &mut self.batch_actions[..count * self.act_dim];
-                crate::answer::compute(&served.actor, obs, out, h.seq)
-            }
+        let request = Request {
+            protocol: h.protocol,
+            count: h.count as usize,
+            deadline_unix_ns: h.deadline_unix_ns,
+            seq: h.seq,
         };
-        let len = if status == Status::Ok {
-            count * self.act_dim
-        } else {
-            0
-        };
+        let (status, len) = answer(&served.actor, &request, obs, &mut self.batch_actions);
         match active.loan_slice_uninit(len) {
             Ok(r) => {
                 let mut r = r.write_from_slice(&self.batch_actions[..len]);
@@ -185,7 +157,7 @@ impl State {
                     model_version: served.version,
                     compute_ns: t0.elapsed().as_nanos() as u64,
                     status: status as u32,
-                    count: if len > 0 { count as u32 } else { 0 },
+                    count: (len / self.act_dim.max(1)) as u32,
                 };
                 if let Err(e) = r.send() {
                     tracing::debug!(error = ?e, seq = h.seq, "batched response not delivered");
@@ -232,13 +204,8 @@ impl State {
 
     fn serve_status(&mut self) {
         loop {
-            let active = match self.status_server.receive() {
-                Ok(Some(a)) => a,
-                Ok(None) => return,
-                Err(e) => {
-                    tracing::warn!(error = ?e, "receiving a status request failed");
-                    return;
-                }
+            let Some(active) = received(self.status_server.receive(), "a status request") else {
+                return;
             };
             let status = ServerStatus {
                 protocol: PROTOCOL_VERSION,
@@ -274,13 +241,8 @@ impl State {
     /// Operator commands: list versions, pin, unpin, rollback.
     fn serve_control(&mut self) {
         loop {
-            let active = match self.control_server.receive() {
-                Ok(Some(a)) => a,
-                Ok(None) => return,
-                Err(e) => {
-                    tracing::warn!(error = ?e, "receiving a control request failed");
-                    return;
-                }
+            let Some(active) = received(self.control_server.receive(), "a control request") else {
+                return;
             };
             let req = *active.payload();
             let status = match (req.protocol, ControlOp::from_u32(req.op)) {

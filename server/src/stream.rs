@@ -11,9 +11,10 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
-use srpo_wire::{ACTION_REPLAY, ActionHeader, MAX_BATCH, ObservationHeader, Status, StreamNames};
+use srpo_wire::{ACTION_REPLAY, ActionHeader, MAX_BATCH, ObservationHeader, StreamNames};
 
 use crate::ServeError;
+use crate::answer::{Request, answer, received};
 use crate::registry::Registry;
 use crate::stats::Stats;
 
@@ -70,7 +71,6 @@ pub(crate) struct Stream {
     history: usize,
     subscribers: Vec<iceoryx2::identifiers::UniqueSubscriberId>,
     listed: Vec<iceoryx2::identifiers::UniqueSubscriberId>,
-    obs_dim: usize,
     act_dim: usize,
     actions: Vec<f32>,
 }
@@ -154,7 +154,6 @@ impl Stream {
             history: config.history,
             subscribers: Vec::new(),
             listed: Vec::new(),
-            obs_dim,
             act_dim,
             actions: vec![0.0; MAX_BATCH * act_dim],
         })
@@ -193,32 +192,21 @@ impl Stream {
     }
 
     fn serve_one(&mut self, registry: &Registry, stats: &mut Stats) -> bool {
-        let sample = match self.subscriber.receive() {
-            Ok(Some(s)) => s,
-            Ok(None) => return false,
-            Err(e) => {
-                tracing::warn!(error = ?e, "receiving an observation failed");
-                return false;
-            }
+        let Some(sample) = received(self.subscriber.receive(), "an observation") else {
+            return false;
         };
         let t0 = Instant::now();
         let h = *sample.user_header();
         let obs: &[f32] = sample.payload();
-        let count = h.count as usize;
         let served = registry.current();
-        let status = match (count <= MAX_BATCH)
-            .then_some(())
-            .ok_or(Status::WrongObsLen)
-            .and_then(|()| crate::answer::validate(h.protocol, obs, count, self.obs_dim, 0))
-        {
-            Err(s) => s,
-            Ok(()) => {
-                let out = &mut self.actions[..count * self.act_dim];
-                crate::answer::compute(&served.actor, obs, out, h.seq)
-            }
+        let request = Request {
+            protocol: h.protocol,
+            count: h.count as usize,
+            deadline_unix_ns: 0,
+            seq: h.seq,
         };
+        let (status, len) = answer(&served.actor, &request, obs, &mut self.actions);
         drop(sample);
-        let n = if status == Status::Ok { count } else { 0 };
         let header = ActionHeader {
             source_id: h.source_id,
             seq: h.seq,
@@ -226,13 +214,13 @@ impl Stream {
             model_version: served.version,
             server_ns: 0,
             status: status as u32,
-            count: n as u32,
+            count: (len / self.act_dim.max(1)) as u32,
             act_dim: self.act_dim as u32,
             flags: 0,
         };
-        self.publish(header, n * self.act_dim, t0);
+        self.publish(header, len, t0);
         stats.record(status, t0.elapsed().as_nanos() as u64);
-        self.remember(header, n * self.act_dim);
+        self.remember(header, len);
         true
     }
 

@@ -113,9 +113,14 @@ impl StreamNames {
         StreamNames {
             obs: obs.to_string(),
             actions: actions.to_string(),
-            obs_wake: format!("{obs}/wake"),
-            actions_wake: format!("{actions}/wake"),
+            obs_wake: Self::wake(obs),
+            actions_wake: Self::wake(actions),
         }
+    }
+
+    /// The event that wakes the readers of `topic`.
+    pub fn wake(topic: &str) -> String {
+        format!("{topic}/wake")
     }
 
     /// The default topics of a server called `base`: `base/obs` and `base/actions`.
