@@ -359,7 +359,7 @@ impl Registry {
 
     /// Looks at the directory again: new or changed files are validated (unchanged ones are
     /// not retried), vanished ones forgotten, and the target version (the pin, else the highest
-    /// valid one) is swapped in if it is not the one served.
+    /// valid one if it is newer than the one served) is swapped in.
     pub fn rescan(&self) {
         let mut control = self.lock();
         let paths = candidates(&self.dir);
@@ -407,9 +407,14 @@ impl Registry {
                 },
             );
         }
-        let target = control.pinned.or_else(|| highest_valid(&control));
+        // without a pin only a newer version moves the server: files vanishing (a directory
+        // being removed, the newest file deleted) never roll it back to an older one
+        let serving = self.current().version;
+        let target = control
+            .pinned
+            .or_else(|| highest_valid(&control).filter(|v| *v > serving));
         if let Some(v) = target
-            && v != self.current().version
+            && v != serving
         {
             let preloaded = fresh.filter(|(_, m)| m.info.model_version == v);
             if let Err(e) = self.swap_to(&mut control, v, preloaded) {
