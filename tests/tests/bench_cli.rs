@@ -8,7 +8,9 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
     let server = cargo_bin("srpo-server", "srpo-server");
     let out = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let json = out.path().join("rows.json");
-    // a smoke run of the real command: tiny counts, every kind, one transport size
+    // a smoke run of the real command: tiny counts, every kind, one transport size; the time
+    // budget is far above the ~80 s this takes alone in a debug build, because a budget that
+    // runs out drops the last rows (stream, batches), and CI runs other tests beside this one
     let run = Command::new(&bench)
         .args([
             "--n",
@@ -20,7 +22,7 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
             "--sizes",
             "17",
         ])
-        .args(["--no-progress", "--max-seconds", "120"])
+        .args(["--no-progress", "--max-seconds", "1200"])
         .arg("--server-bin")
         .arg(&server)
         .arg("--out")
