@@ -18,7 +18,7 @@ def mlp(t, p, x):
     return (h @ t[p + '.4.weight'].T + t[p + '.4.bias'])[:, 0]
 
 def q(t, s, a):
-    x = np.concatenate([s, a], 1)
+    x = np.concatenate([a, s], 1)  # upstream TwinQ takes the action first
     return np.minimum(mlp(t, 'q0_target.q1', x), mlp(t, 'q0_target.q2', x))
 
 d = np.load(sys.argv[1])
