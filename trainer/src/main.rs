@@ -103,6 +103,13 @@ struct Cli {
     /// r·1000/(max − min episode return)).
     #[arg(long, value_enum)]
     reward_scale: Option<RewardScale>,
+    /// Multiply the stored rewards by this number instead of --reward-scale's rule. The
+    /// locomotion rule maps the dataset's return range to 1000, which assumes D4RL's wide
+    /// ranges (×0.18 for halfcheetah-medium-v2); a dataset from a single policy has a narrow
+    /// range and gets a far larger factor (×2.91 for halfcheetah-medium.npz here), a critic
+    /// scale IQL's defaults were not tuned for. β (the score weight) is relative to it.
+    #[arg(long, conflicts_with = "reward_scale")]
+    reward_factor: Option<f32>,
     /// Divide dataset actions by this to fit the policy's tanh range (default: the largest
     /// |action| if above 1, else 1); stored in the model as srpo.action_scale.
     #[arg(long)]
@@ -234,9 +241,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         cfg.expectile = t;
     }
-    let data = match (&cli.dataset, cli.bandit, cli.builtin) {
+    if let Some(f) = cli.reward_factor
+        && !(f.is_finite() && f > 0.0)
+    {
+        bail!("--reward-factor must be a positive number, got {f}");
+    }
+    let mut data = match (&cli.dataset, cli.bandit, cli.builtin) {
         (Some(path), ..) => {
-            let scale = cli.reward_scale.unwrap_or(cfg.reward_scale);
+            let scale = match cli.reward_factor {
+                Some(_) => RewardScale::None,
+                None => cli.reward_scale.unwrap_or(cfg.reward_scale),
+            };
             cfg.reward_scale = scale;
             Dataset::load(path, scale, cli.action_scale)?
         }
@@ -245,7 +260,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             b.dataset(cli.bandit_samples.max(2), &mut Rng::new(cli.seed))
         }
         (None, None, Some(Builtin::PendulumMedium)) => {
-            let scale = cli.reward_scale.unwrap_or(cfg.reward_scale);
+            let scale = match cli.reward_factor {
+                Some(_) => RewardScale::None,
+                None => cli.reward_scale.unwrap_or(cfg.reward_scale),
+            };
             cfg.reward_scale = scale;
             // the dataset's own seed, so the data stay the same whatever --seed trains with
             let (arrays, _) = pendulum::dataset(150, &mut Rng::new(11), pendulum::medium_action);
@@ -258,6 +276,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         (None, None, None) => bail!("give --dataset FILE, --builtin NAME or --bandit NAME"),
     };
+    if let Some(f) = cli.reward_factor {
+        data.multiply_rewards(f);
+    }
     eprintln!(
         "srpo-train: {} — {} transitions, obs {} act {}, reward scale {:?} (×{:.4}), action scale {}; β {}, τ {}, preset {:?}",
         data.name,

@@ -588,6 +588,11 @@ impl VersionWriter<'_> {
                 (ACTION_SCALE_KEY.into(), self.data.action_scale.to_string()),
                 ("srpo.beta".into(), cfg.beta.to_string()),
                 ("srpo.policy_step".into(), step.to_string()),
+                // the critic inside is in these units (β and Q values are relative to it)
+                (
+                    "srpo.reward_factor".into(),
+                    self.data.reward_factor.to_string(),
+                ),
                 ("srpo.seed".into(), cfg.seed.to_string()),
                 ("srpo.task".into(), cfg.task.clone()),
             ]),

@@ -246,6 +246,13 @@ impl Dataset {
         Ok(d)
     }
 
+    /// Multiplies every reward by `factor` (on top of any scaling already applied), for a
+    /// user who knows the scale their critic should see (`srpo-train --reward-factor`).
+    pub fn multiply_rewards(&mut self, factor: f32) {
+        self.rew.iter_mut().for_each(|r| *r *= factor);
+        self.reward_factor *= factor;
+    }
+
     fn scale_rewards(&mut self, path: &Path, scale: RewardScale) -> Result<(), DataError> {
         match scale {
             RewardScale::None => {}
@@ -374,6 +381,16 @@ mod tests {
         let a = Dataset::from_arrays(p, &arrays(6, &[], &[]), RewardScale::Antmaze, Some(1.0))
             .expect("valid");
         assert_eq!(a.rew[0], -1.0);
+    }
+
+    #[test]
+    fn a_reward_factor_multiplies_every_reward_and_is_recorded() {
+        let p = Path::new("t.npz");
+        let mut d = Dataset::from_arrays(p, &arrays(6, &[2], &[4]), RewardScale::None, None)
+            .expect("valid");
+        d.multiply_rewards(0.25);
+        assert_eq!(d.rew, vec![0.0, 0.25, 0.75, 1.0]);
+        assert_eq!(d.reward_factor, 0.25);
     }
 
     #[test]
