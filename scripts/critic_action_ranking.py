@@ -3,14 +3,10 @@ Q at the data action against uniformly random and perturbed (±0.2) actions.
 
     python scripts/critic_action_ranking.py DATASET.npz DIR/stages/critic.safetensors [...]
 
-Needs numpy only (the safetensors file is read by hand). See docs/TRAINING.md."""
-import json, struct, sys
+Needs numpy and srpo_client (`pip install ./client/python`). See docs/TRAINING.md."""
+import sys
 import numpy as np
-
-def load(p):
-    b = open(p, 'rb').read(); n = struct.unpack('<Q', b[:8])[0]; h = json.loads(b[8:8 + n]); data = b[8 + n:]
-    return {k: np.frombuffer(data[v['data_offsets'][0]:v['data_offsets'][1]], dtype=np.float32).reshape(v['shape'])
-            for k, v in h.items() if k != '__metadata__'}
+from srpo_client.reference import read_safetensors
 
 def mlp(t, p, x):
     h = np.maximum(x @ t[p + '.0.weight'].T + t[p + '.0.bias'], 0)
@@ -26,7 +22,7 @@ rng = np.random.default_rng(0)
 idx = rng.choice(len(d['observations']), 1000, replace=False)
 s, a = d['observations'][idx].astype(np.float32), d['actions'][idx].astype(np.float32)
 for path in sys.argv[2:]:
-    t = load(path)
+    t, _ = read_safetensors(path)
     qd = q(t, s, a)
     q0 = q(t, s, np.zeros_like(a))
     qr = np.stack([q(t, s, rng.uniform(-1, 1, a.shape).astype(np.float32)) for _ in range(32)])

@@ -87,7 +87,8 @@ struct Cli {
     /// 0.05 for tasks not in it, 0.2 for --bandit).
     #[arg(long)]
     beta: Option<f32>,
-    /// ω(t) of the score term (upstream --WT; default vds = σ²).
+    /// ω(t) of the score term (upstream --WT; default vds = σ²). On halfcheetah-medium.npz
+    /// `score` reached the data's level where vds stayed far below (docs/TRAINING.md).
     #[arg(long, value_enum, default_value_t = Weighting::Vds)]
     weighting: Weighting,
     /// Subtract the noise from ε̂ (the SDS baseline; off upstream by default).

@@ -21,7 +21,8 @@ pub enum Weighting {
     Vds,
     /// ω = 1 (`stable`).
     Stable,
-    /// ω = α_t/σ_t (`score`).
+    /// ω = α_t/σ_t (`score`): the small diffusion times dominate, which holds a deterministic
+    /// policy to one mode of a multi-modal (e.g. bang-bang) behaviour instead of between modes.
     Score,
 }
 
