@@ -293,6 +293,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         cfg.expectile,
         cli.preset
     );
+    if cfg.reward_scale == RewardScale::Locomotion && data.reward_factor > 1.0 {
+        // D4RL's locomotion sets get ×0.09–0.34 from this rule; a narrower range usually means
+        // one policy's data, whose Q then lives on a scale upstream's β was not tuned for
+        eprintln!(
+            "srpo-train: the episode returns span less than 1000, so the locomotion rule \
+             multiplies rewards by {:.2}; on data from one policy --reward-factor (e.g. 0.178, \
+             D4RL halfcheetah-medium's) trained better (docs/TRAINING.md)",
+            data.reward_factor
+        );
+    }
     if cli.beta.is_none() && beta_for_task(&task).is_none() {
         eprintln!(
             "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
