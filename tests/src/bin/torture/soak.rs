@@ -54,7 +54,8 @@ pub struct SoakReport {
     /// The clients' own results.
     pub good: Vec<Good>,
     /// Whether the soak passed: nothing lost, no wrong answer, the server alive and exiting
-    /// cleanly, RSS growth after warm-up under 1 MiB + 1 %, fds flat.
+    /// cleanly, RSS growth after warm-up under 1 MiB + 1 %, fds flat (the lowest of the last
+    /// three samples, as a model file is open while a version is read).
     pub pass: bool,
 }
 
@@ -117,11 +118,21 @@ pub fn run(
     let worst = |f: fn(&Good) -> f64| good.iter().map(f).fold(0.0, f64::max);
     let lost = good.iter().map(|g| g.errors + g.wrong).sum();
     let rss_growth = end.1.saturating_sub(warm.1);
+    // the reload thread holds a model file open for the moment it reads a new version, so one
+    // sample can catch it; a leak raises every later sample, so the settled count is the
+    // lowest of the last three (CI caught 47 -> 48 on the very last sample of a 6 s soak)
+    let settled_fds = samples
+        .iter()
+        .rev()
+        .take(3)
+        .map(|s| s.2)
+        .min()
+        .unwrap_or_default();
     let pass = alive
         && lost == 0
         && good.iter().all(|g| g.exit_ok && g.ok > 0)
         && rss_growth <= 1024 + warm.1 / 100
-        && end.2 <= warm.2;
+        && settled_fds <= warm.2;
     Ok(SoakReport {
         clients,
         seconds: elapsed,
