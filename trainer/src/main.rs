@@ -247,25 +247,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     {
         bail!("--reward-factor must be a positive number, got {f}");
     }
+    // an explicit factor replaces the rule (applied below, on the stored rewards)
+    let scale = match cli.reward_factor {
+        Some(_) => RewardScale::None,
+        None => cli.reward_scale.unwrap_or(cfg.reward_scale),
+    };
+    cfg.reward_scale = scale;
     let mut data = match (&cli.dataset, cli.bandit, cli.builtin) {
-        (Some(path), ..) => {
-            let scale = match cli.reward_factor {
-                Some(_) => RewardScale::None,
-                None => cli.reward_scale.unwrap_or(cfg.reward_scale),
-            };
-            cfg.reward_scale = scale;
-            Dataset::load(path, scale, cli.action_scale)?
-        }
+        (Some(path), ..) => Dataset::load(path, scale, cli.action_scale)?,
         (None, Some(b), _) => {
             cfg.reward_scale = RewardScale::None;
             b.dataset(cli.bandit_samples.max(2), &mut Rng::new(cli.seed))
         }
         (None, None, Some(Builtin::PendulumMedium)) => {
-            let scale = match cli.reward_factor {
-                Some(_) => RewardScale::None,
-                None => cli.reward_scale.unwrap_or(cfg.reward_scale),
-            };
-            cfg.reward_scale = scale;
             // the dataset's own seed, so the data stay the same whatever --seed trains with
             let (arrays, _) = pendulum::dataset(150, &mut Rng::new(11), pendulum::medium_action);
             Dataset::from_arrays(
