@@ -102,7 +102,6 @@ pub fn train(
     opts: &RunOptions,
 ) -> Result<RunReport, TrainError> {
     std::fs::create_dir_all(&opts.out).map_err(|e| TrainError::io(&opts.out, e))?;
-    let fp = fingerprint(data);
     let mut report = RunReport::default();
     let need_behavior = matches!(
         opts.stage,
@@ -113,37 +112,39 @@ pub fn train(
         StageSel::All | StageSel::Critic | StageSel::Policy
     );
     let behavior = if need_behavior {
-        let (net, r) = behavior_stage(data, cfg, opts, &fp)?;
+        let (net, r) = behavior_stage(data, cfg, opts, &fingerprint(data, "behavior"))?;
         report.stages.push(r);
         Some(net)
     } else {
         None
     };
     let critic = if need_critic {
-        let (c, r) = critic_stage(data, cfg, opts, &fp)?;
+        let (c, r) = critic_stage(data, cfg, opts, &fingerprint(data, "critic"))?;
         report.stages.push(r);
         Some(c)
     } else {
         None
     };
     if let (StageSel::All | StageSel::Policy, Some(b), Some(c)) = (opts.stage, &behavior, &critic) {
-        let (r, versions) = policy_stage(data, cfg, opts, &fp, b, c)?;
+        let (r, versions) = policy_stage(data, cfg, opts, &fingerprint(data, "policy"), b, c)?;
         report.stages.push(r);
         report.versions = versions;
     }
     Ok(report)
 }
 
-/// Identifies a dataset by content, so a stage is never reused on other data.
-pub fn fingerprint(data: &Dataset) -> String {
+/// Identifies a dataset by content, so a stage is never reused on other data. The behaviour
+/// model sees only observations and actions, so its fingerprint leaves out rewards and
+/// terminals: a run that changes only the reward scaling reuses it.
+pub fn fingerprint(data: &Dataset, stage: &str) -> String {
+    let behavior_only = stage == "behavior";
+    let (rew, done): (&[f32], &[f32]) = if behavior_only {
+        (&[], &[])
+    } else {
+        (&data.rew, &data.done)
+    };
     let mut bytes = Vec::with_capacity(4 * (data.obs.len() + data.act.len() + 2 * data.len()));
-    for v in data
-        .obs
-        .iter()
-        .chain(&data.act)
-        .chain(&data.rew)
-        .chain(&data.done)
-    {
+    for v in data.obs.iter().chain(&data.act).chain(rew).chain(done) {
         bytes.extend(v.to_le_bytes());
     }
     hex_sha256(&bytes)
@@ -760,4 +761,30 @@ pub fn next_version(dir: &Path) -> Result<u64, TrainError> {
         }
     }
     Ok(top + 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::bandit::Bandit;
+
+    #[test]
+    fn only_the_reward_reading_stages_see_a_reward_change() {
+        let data = Bandit::EightGaussians.dataset(64, &mut Rng::new(1));
+        let mut scaled = data.clone();
+        scaled.multiply_rewards(0.5);
+        assert_eq!(
+            fingerprint(&data, "behavior"),
+            fingerprint(&scaled, "behavior")
+        );
+        for stage in ["critic", "policy"] {
+            assert_ne!(fingerprint(&data, stage), fingerprint(&scaled, stage));
+        }
+        let mut moved = data.clone();
+        moved.act[0] += 0.1;
+        assert_ne!(
+            fingerprint(&data, "behavior"),
+            fingerprint(&moved, "behavior")
+        );
+    }
 }

@@ -276,9 +276,7 @@ impl Dataset {
                         ),
                     });
                 }
-                let factor = (1000.0 / (hi - lo)) as f32;
-                self.rew.iter_mut().for_each(|r| *r *= factor);
-                self.reward_factor = factor;
+                self.multiply_rewards((1000.0 / (hi - lo)) as f32);
             }
         }
         Ok(())
