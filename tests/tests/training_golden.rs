@@ -182,6 +182,7 @@ fn srpo_step_matches_pytorch() {
     let cfg = policy::SrpoConfig {
         beta: scalar(&g, "srpo.beta"),
         weighting: policy::Weighting::Vds,
+        twin: policy::Twin::Mean,
         baseline: false,
         rms_normalize: false,
     };

@@ -4,7 +4,7 @@
 use srpo_model_format::{BehaviorSpec, CriticSpec};
 
 use crate::data::RewardScale;
-use crate::stages::policy::Weighting;
+use crate::stages::policy::{Twin, Weighting};
 
 /// Steps and batch size of one stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -174,6 +174,8 @@ pub struct TrainConfig {
     pub beta: f32,
     /// ω(t).
     pub weighting: Weighting,
+    /// How ∇ₐQ combines the twin heads.
+    pub twin: Twin,
     /// Subtract the noise from ε̂.
     pub baseline: bool,
     /// RMS-normalise ∇ₐQ per sample.
@@ -196,6 +198,7 @@ impl TrainConfig {
             seed,
             beta: beta_for_task(task).unwrap_or(DEFAULT_BETA),
             weighting: Weighting::Vds,
+            twin: Twin::Mean,
             baseline: false,
             rms_normalize: maze,
             expectile: if maze { 0.9 } else { 0.7 },

@@ -23,7 +23,7 @@ use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Dataset, RewardScale};
 use srpo_train::envs::pendulum;
 use srpo_train::run::{RunOptions, StageSel, train};
-use srpo_train::stages::policy::Weighting;
+use srpo_train::stages::policy::{Twin, Weighting};
 
 /// Train an SRPO policy offline and write it as versioned model files.
 ///
@@ -91,6 +91,9 @@ struct Cli {
     /// `score` reached the data's level where vds stayed far below (docs/TRAINING.md).
     #[arg(long, value_enum, default_value_t = Weighting::Vds)]
     weighting: Weighting,
+    /// How ∇ₐQ combines the critic's twin target heads (upstream: mean).
+    #[arg(long, value_enum, default_value_t = Twin::Mean)]
+    twin: Twin,
     /// Subtract the noise from ε̂ (the SDS baseline; off upstream by default).
     #[arg(long)]
     baseline: bool,
@@ -232,6 +235,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         cfg.beta = b;
     }
     cfg.weighting = cli.weighting;
+    cfg.twin = cli.twin;
     cfg.baseline = cli.baseline;
     if let Some(s) = cli.rms_normalize {
         cfg.rms_normalize = s == Switch::On;

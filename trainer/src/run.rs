@@ -566,12 +566,13 @@ impl VersionWriter<'_> {
             .to_policy_weights()
             .map_err(|e| TrainError::Write(e.to_string()))?;
         let provenance = format!(
-            "{}; task {}; seed {}; beta {}; weighting {:?}; baseline {}; behavior {}x{}; critic {}x{}; policy {}/{}x{}",
+            "{}; task {}; seed {}; beta {}; weighting {:?}; twin {:?}; baseline {}; behavior {}x{}; critic {}x{}; policy {}/{}x{}",
             tool(),
             cfg.task,
             cfg.seed,
             cfg.beta,
             cfg.weighting,
+            cfg.twin,
             cfg.baseline,
             p.behavior.steps,
             p.behavior.batch,
@@ -660,6 +661,7 @@ fn policy_stage(
     let srpo = SrpoConfig {
         beta: cfg.beta,
         weighting: cfg.weighting,
+        twin: cfg.twin,
         baseline: cfg.baseline,
         rms_normalize: cfg.rms_normalize,
     };

@@ -7,7 +7,7 @@ use nalgebra::{DMatrix, SymmetricEigen};
 use srpo_nn::mixture::GaussianMixture;
 use srpo_nn::tensor::Mat;
 use srpo_nn::vp::VpSchedule;
-use srpo_train::stages::policy::{ActionCritic, SrpoConfig, Weighting, action_grad, weights};
+use srpo_train::stages::policy::{ActionCritic, SrpoConfig, Twin, Weighting, action_grad, weights};
 
 /// Quadrature points (t, z, weight).
 type Grid = [(f32, f32, f64)];
@@ -19,7 +19,7 @@ struct Quadratic {
 }
 
 impl ActionCritic for Quadratic {
-    fn dq_da(&self, a: &Mat, _s: &Mat) -> (Mat, f32) {
+    fn dq_da(&self, a: &Mat, _s: &Mat, _twin: Twin) -> (Mat, f32) {
         let g = a.map(|a| -2.0 * (a - self.target));
         let q = a.iter().map(|a| -(a - self.target).powi(2)).sum::<f32>() / a.ncols() as f32;
         (g, q)
@@ -79,6 +79,7 @@ fn fixed_point(
         weighting: Weighting::Vds,
         baseline: false,
         rms_normalize: false,
+        twin: Twin::Mean,
     };
     let critic = Quadratic { target: a_tar };
     let mut a = a0;

@@ -2,7 +2,7 @@
 //!
 //! Per step, for states s: a = π_θ(s); t ~ U[0.02, 0.98); a_t = α_t a + σ_t z;
 //! ε̂ = ε_ψ(a_t, t, s) from the frozen behaviour model in evaluation mode (optionally ε̂ − z,
-//! the SDS baseline); g = ∇ₐ ½(Q̄1 + Q̄2)(a, s) from the frozen *target* twin Q (optionally
+//! the SDS baseline); g = ∇ₐ ½(Q̄1 + Q̄2)(a, s) (or ∇ₐ min, `--twin min`) from the frozen *target* twin Q (optionally
 //! RMS-normalised per sample, forced on for AntMaze upstream); the gradient reaching the
 //! policy's output is (w_t ε̂ − β g)/B, back-propagated through tanh and the MLP.
 
@@ -37,6 +37,15 @@ impl Weighting {
     }
 }
 
+/// How ∇ₐQ combines the critic's twin target heads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Twin {
+    /// ½(Q̄1 + Q̄2), upstream's choice.
+    Mean,
+    /// min(Q̄1, Q̄2) per sample: the pessimistic head's gradient, as IQL's own Q target uses.
+    Min,
+}
+
 /// What the SRPO gradient depends on besides the networks.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SrpoConfig {
@@ -48,6 +57,8 @@ pub struct SrpoConfig {
     pub baseline: bool,
     /// Normalise ∇ₐQ per sample by its RMS (upstream: AntMaze only).
     pub rms_normalize: bool,
+    /// How the twin heads combine.
+    pub twin: Twin,
 }
 
 /// One step's loss and the quantities the parity tests compare.
@@ -71,22 +82,36 @@ pub struct SrpoGrad {
 
 /// What SRPO needs from a critic: ∇ₐQ(s, a) and the mean Q, per sample.
 pub trait ActionCritic {
-    /// `(∇ₐQ [A, B], mean Q)` at actions `a [A, B]`, states `s [S, B]`.
-    fn dq_da(&self, a: &Mat, s: &Mat) -> (Mat, f32);
+    /// `(∇ₐQ [A, B], mean Q)` at actions `a [A, B]`, states `s [S, B]`; `twin` says how a
+    /// critic with twin heads combines them (others ignore it).
+    fn dq_da(&self, a: &Mat, s: &Mat, twin: Twin) -> (Mat, f32);
 }
 
-/// Upstream's choice: the mean of the *target* twin heads, ½(Q̄1 + Q̄2) (not the min).
+/// The *target* twin heads, combined per `twin` (upstream: the mean).
 impl ActionCritic for IqlCritic {
-    fn dq_da(&self, a: &Mat, s: &Mat) -> (Mat, f32) {
+    fn dq_da(&self, a: &Mat, s: &Mat, twin: Twin) -> (Mat, f32) {
         let input = vstack(&[a, s]);
         let b = s.ncols();
-        let half = Mat::from_element(1, b, 0.5);
+        let ones = Mat::from_element(1, b, 1.0);
+        let heads = [&self.q_target.q1, &self.q_target.q2].map(|q| {
+            let tape = q.forward_tape(input.clone());
+            let g = q.input_grad(&tape, &ones).rows(0, a.nrows()).into_owned();
+            (tape.output, g)
+        });
+        let [(q1, g1), (q2, g2)] = heads;
         let mut g = Mat::zeros(a.nrows(), b);
         let mut q_sum = 0.0f64;
-        for q in [&self.q_target.q1, &self.q_target.q2] {
-            let tape = q.forward_tape(input.clone());
-            q_sum += tape.output.iter().map(|v| f64::from(*v)).sum::<f64>() * 0.5;
-            g += q.input_grad(&tape, &half).rows(0, a.nrows());
+        for j in 0..b {
+            let (qj, gj) = match twin {
+                Twin::Mean => (
+                    0.5 * (q1[(0, j)] + q2[(0, j)]),
+                    (g1.column(j) + g2.column(j)) * 0.5,
+                ),
+                Twin::Min if q1[(0, j)] <= q2[(0, j)] => (q1[(0, j)], g1.column(j).into_owned()),
+                Twin::Min => (q2[(0, j)], g2.column(j).into_owned()),
+            };
+            q_sum += f64::from(qj);
+            g.set_column(j, &gj);
         }
         (g, (q_sum / b as f64) as f32)
     }
@@ -121,8 +146,10 @@ pub fn action_grad(
     let b = s.ncols();
     let a_t = diffuse(&vp, a, t, z);
     // the two frozen networks are independent: one core each
-    let (mut eps, (mut g, q_mean)) =
-        rayon::join(|| behavior.predict_noise(&a_t, t, s), || critic.dq_da(a, s));
+    let (mut eps, (mut g, q_mean)) = rayon::join(
+        || behavior.predict_noise(&a_t, t, s),
+        || critic.dq_da(a, s, cfg.twin),
+    );
     if cfg.baseline {
         eps -= z;
     }
@@ -227,5 +254,58 @@ impl PolicyStage {
         let lr = self.schedule.at(self.opt.step);
         self.opt.step(self.policy.params_mut(), lr);
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use srpo_model_format::CriticSpec;
+
+    /// ∇ₐ of the combined target heads against central differences of that combination.
+    #[test]
+    fn twin_gradients_match_finite_differences_of_their_combination() {
+        let mut rng = Rng::new(3);
+        let (s_dim, a_dim, b) = (3, 2, 16);
+        let spec = CriticSpec {
+            hidden: 16,
+            layers: 2,
+        };
+        let mut critic = IqlCritic::init(spec, s_dim, a_dim, &mut rng);
+        // the target starts as a copy of Q: make the heads differ so min and mean differ
+        critic.q_target.q2 = IqlCritic::init(spec, s_dim, a_dim, &mut rng).q.q2;
+        let mut a = Mat::zeros(a_dim, b);
+        let mut s = Mat::zeros(s_dim, b);
+        rng.fill_normal(a.as_mut_slice());
+        rng.fill_normal(s.as_mut_slice());
+        let value = |twin: Twin, a: &Mat| {
+            let (q1, q2) = critic.q_target.both(&vstack(&[a, &s]));
+            q1.zip_map(&q2, |x, y| match twin {
+                Twin::Mean => 0.5 * (x + y),
+                Twin::Min => x.min(y),
+            })
+        };
+        for twin in [Twin::Mean, Twin::Min] {
+            let (g, q_mean) = critic.dq_da(&a, &s, twin);
+            assert!((q_mean - value(twin, &a).mean()).abs() < 1e-5);
+            let h = 1e-2;
+            for i in 0..a_dim {
+                let (mut up, mut down) = (a.clone(), a.clone());
+                up.row_mut(i).add_scalar_mut(h);
+                down.row_mut(i).add_scalar_mut(-h);
+                let fd = (value(twin, &up) - value(twin, &down)) / (2.0 * h);
+                for j in 0..b {
+                    assert!(
+                        (fd[(0, j)] - g[(i, j)]).abs() < 1e-2,
+                        "{twin:?} dim {i} sample {j}: fd {} analytic {}",
+                        fd[(0, j)],
+                        g[(i, j)]
+                    );
+                }
+            }
+        }
+        let (mean, _) = critic.dq_da(&a, &s, Twin::Mean);
+        let (min, _) = critic.dq_da(&a, &s, Twin::Min);
+        assert!((mean - min).abs().max() > 1e-3, "the heads differ");
     }
 }
