@@ -1,0 +1,119 @@
+#!/usr/bin/env python3
+"""Does a model's critic point uphill in the true return? A diagnostic for HalfCheetah-v5 (any
+MuJoCo env whose observation holds qpos[1:] and qvel): from states the model's own policy
+visits, perturb the policy's action along the normalized dQ/da (the mean of the target twin
+heads, as SRPO's policy stage uses), or along random directions, step the real simulator, then
+follow the policy for H steps. Prints the change of the discounted return
+G = r_0 + sum_k gamma^k r_k + gamma^(H+1) V(s_H+1) against the critic's predicted change of Q.
+
+    python scripts/critic_gradient_check.py MODEL.safetensors [--horizon 100] [--states 1000]
+
+Needs `pip install ./client/python "gymnasium[mujoco]"`. The critic's values are divided by the
+model's `srpo.reward_factor` to put them in return units (`--reward-factor` for older files).
+See docs/TRAINING.md."""
+import argparse
+
+import numpy as np
+from srpo_client.reference import ReferencePolicy, read_safetensors
+
+GAMMA = 0.99
+STEPS = [-0.3, -0.15, 0.0, 0.15, 0.3]
+
+
+def relu_mlp(t, prefix):
+    return [(t[f"{prefix}.{i}.weight"].astype(np.float64), t[f"{prefix}.{i}.bias"].astype(np.float64))
+            for i in (0, 2, 4)]
+
+
+def forward(layers, x):
+    hidden = []
+    for i, (w, b) in enumerate(layers):
+        x = x @ w.T + b
+        if i < len(layers) - 1:
+            x = np.maximum(x, 0.0)
+            hidden.append(x)
+    return x[..., 0], hidden
+
+
+def q_and_grad(heads, s, a):
+    """½(Q1 + Q2)(a, s) and its gradient in a (upstream's TwinQ takes the action first; two
+    hidden ReLU layers, as upstream's critic)."""
+    x = np.concatenate([a, s])
+    q, g = 0.0, np.zeros(len(x))
+    for layers in heads:
+        y, (h0, h1) = forward(layers, x)
+        d = layers[2][0][0] * (h1 > 0)
+        d = (d @ layers[1][0]) * (h0 > 0)
+        q += y / 2
+        g += (d @ layers[0][0]) / 2
+    return q, g[: len(a)]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("model")
+    ap.add_argument("--env", default="HalfCheetah-v5")
+    ap.add_argument("--horizon", type=int, default=100, help="policy steps after the perturbed one")
+    ap.add_argument("--states", type=int, default=1000, help="states of one policy episode (seed 7)")
+    ap.add_argument("--reward-factor", type=float, help="default: the model's srpo.reward_factor")
+    args = ap.parse_args()
+    import gymnasium as gym
+
+    tensors, meta = read_safetensors(args.model)
+    factor = args.reward_factor or float(meta.get("srpo.reward_factor", "nan"))
+    if not np.isfinite(factor):
+        ap.error(f"{args.model} has no srpo.reward_factor; give --reward-factor")
+    policy = ReferencePolicy(args.model)
+    heads = [relu_mlp(tensors, "critic.q0_target.q1"), relu_mlp(tensors, "critic.q0_target.q2")]
+    value = relu_mlp(tensors, "critic.vf.v")
+    env = gym.make(args.env)
+    sim = env.unwrapped
+
+    obs, _ = env.reset(seed=7)
+    states, every = [], max(1, 1000 // args.states)
+    for k in range(1000):
+        if k % every == 0:
+            states.append((sim.data.qpos.copy(), sim.data.qvel.copy(), obs.copy()))
+        obs, *_ = env.step(policy.act(obs))
+
+    def discounted(qpos, qvel, first):
+        env.reset(seed=1)
+        sim.set_state(qpos, qvel)
+        obs, g, *_ = env.step(first)
+        disc = GAMMA
+        for _ in range(args.horizon):
+            obs, r, *_ = env.step(policy.act(obs))
+            g += disc * r
+            disc *= GAMMA
+        return g + disc * forward(value, obs)[0] / factor
+
+    rng = np.random.default_rng(0)
+    true = np.zeros((len(states), len(STEPS)))
+    pred = np.zeros_like(true)
+    rand = np.zeros((len(states), 2))
+    for i, (qpos, qvel, s) in enumerate(states):
+        a0 = policy.act(s)
+        _, g = q_and_grad(heads, s, a0)
+        g /= np.sqrt((g**2).mean()) + 1e-12
+        for j, step in enumerate(STEPS):
+            a = np.clip(a0 + step * g, -1, 1)
+            true[i, j] = discounted(qpos, qvel, a)
+            pred[i, j] = q_and_grad(heads, s, a)[0] / factor
+        z = rng.standard_normal(a0.shape)
+        z /= np.sqrt((z**2).mean())
+        rand[i] = [discounted(qpos, qvel, np.clip(a0 + sign * 0.15 * z, -1, 1)) for sign in (1, -1)]
+    base = STEPS.index(0.0)
+    d_true, d_pred = true - true[:, [base]], pred - pred[:, [base]]
+    print(f"{args.model}: {len(states)} states, horizon {args.horizon}, reward factor {factor}")
+    for j, step in enumerate(STEPS):
+        if j != base:
+            print(f"  along dQ/da x {step:+.2f} (RMS): true dG {d_true[:, j].mean():+7.2f}"
+                  f" (P > 0: {np.mean(d_true[:, j] > 0):.2f})   critic dQ {d_pred[:, j].mean():+7.2f}")
+    print(f"  random directions x 0.15 (both signs): true dG {(rand - true[:, [base]]).mean():+7.2f}")
+    off = [j for j in range(len(STEPS)) if j != base]
+    corr = np.corrcoef(d_true[:, off].ravel(), d_pred[:, off].ravel())[0, 1]
+    print(f"  correlation of true dG and critic dQ over the perturbations: {corr:.3f}")
+
+
+if __name__ == "__main__":
+    main()
