@@ -7,6 +7,10 @@ follow the policy for H steps. Prints the change of the discounted return
 G = r_0 + sum_k gamma^k r_k + gamma^(H+1) V(s_H+1) against the critic's predicted change of Q.
 
     python scripts/critic_gradient_check.py MODEL.safetensors [--horizon 100] [--states 1000]
+        [--extra-critic DIR/stages/critic.safetensors ...] [--reduce mean|min]
+
+`--extra-critic` adds other critics' target heads (trainer stage files) to the model's own, and
+`--reduce min` follows, per state, the head with the lowest Q instead of the heads' mean.
 
 Needs `pip install ./client/python "gymnasium[mujoco]"`. The critic's values are divided by the
 model's `srpo.reward_factor` to put them in return units (`--reward-factor` for older files).
@@ -35,18 +39,21 @@ def forward(layers, x):
     return x[..., 0], hidden
 
 
-def q_and_grad(heads, s, a):
-    """½(Q1 + Q2)(a, s) and its gradient in a (upstream's TwinQ takes the action first; two
-    hidden ReLU layers, as upstream's critic)."""
+def q_and_grad(heads, s, a, reduce="mean"):
+    """Q(a, s) of the heads combined by `reduce` (mean, or the lowest head) and its gradient in
+    a (upstream's TwinQ takes the action first; two hidden ReLU layers, as upstream's critic)."""
     x = np.concatenate([a, s])
-    q, g = 0.0, np.zeros(len(x))
+    qs, gs = [], []
     for layers in heads:
         y, (h0, h1) = forward(layers, x)
         d = layers[2][0][0] * (h1 > 0)
         d = (d @ layers[1][0]) * (h0 > 0)
-        q += y / 2
-        g += (d @ layers[0][0]) / 2
-    return q, g[: len(a)]
+        qs.append(y)
+        gs.append((d @ layers[0][0])[: len(a)])
+    if reduce == "min":
+        i = int(np.argmin(qs))
+        return qs[i], gs[i]
+    return float(np.mean(qs)), np.mean(gs, axis=0)
 
 
 def main():
@@ -56,6 +63,8 @@ def main():
     ap.add_argument("--horizon", type=int, default=100, help="policy steps after the perturbed one")
     ap.add_argument("--states", type=int, default=1000, help="states of one policy episode (seed 7)")
     ap.add_argument("--reward-factor", type=float, help="default: the model's srpo.reward_factor")
+    ap.add_argument("--extra-critic", nargs="*", default=[], help="more critic stage files")
+    ap.add_argument("--reduce", choices=["mean", "min"], default="mean")
     args = ap.parse_args()
     import gymnasium as gym
 
@@ -64,7 +73,10 @@ def main():
     if not np.isfinite(factor):
         ap.error(f"{args.model} has no srpo.reward_factor; give --reward-factor")
     policy = ReferencePolicy(args.model)
-    heads = [relu_mlp(tensors, "critic.q0_target.q1"), relu_mlp(tensors, "critic.q0_target.q2")]
+    heads = [relu_mlp(tensors, f"critic.q0_target.q{i}") for i in (1, 2)]
+    for path in args.extra_critic:
+        extra, _ = read_safetensors(path)
+        heads += [relu_mlp(extra, f"q0_target.q{i}") for i in (1, 2)]
     value = relu_mlp(tensors, "critic.vf.v")
     env = gym.make(args.env)
     sim = env.unwrapped
@@ -93,18 +105,19 @@ def main():
     rand = np.zeros((len(states), 2))
     for i, (qpos, qvel, s) in enumerate(states):
         a0 = policy.act(s)
-        _, g = q_and_grad(heads, s, a0)
+        _, g = q_and_grad(heads, s, a0, args.reduce)
         g /= np.sqrt((g**2).mean()) + 1e-12
         for j, step in enumerate(STEPS):
             a = np.clip(a0 + step * g, -1, 1)
             true[i, j] = discounted(qpos, qvel, a)
-            pred[i, j] = q_and_grad(heads, s, a)[0] / factor
+            pred[i, j] = q_and_grad(heads, s, a, args.reduce)[0] / factor
         z = rng.standard_normal(a0.shape)
         z /= np.sqrt((z**2).mean())
         rand[i] = [discounted(qpos, qvel, np.clip(a0 + sign * 0.15 * z, -1, 1)) for sign in (1, -1)]
     base = STEPS.index(0.0)
     d_true, d_pred = true - true[:, [base]], pred - pred[:, [base]]
-    print(f"{args.model}: {len(states)} states, horizon {args.horizon}, reward factor {factor}")
+    print(f"{args.model}: {len(states)} states, horizon {args.horizon}, reward factor {factor},"
+          f" {len(heads)} heads, {args.reduce}")
     for j, step in enumerate(STEPS):
         if j != base:
             print(f"  along dQ/da x {step:+.2f} (RMS): true dG {d_true[:, j].mean():+7.2f}"
