@@ -184,8 +184,8 @@ fn tool() -> String {
 /// Checks that a stage file was made from this dataset.
 fn check_dataset(file: &StageFile, path: &Path, fp: &str) -> Result<(), TrainError> {
     let got = file.meta(path, "srpo.dataset_sha256")?;
-    let stage = file.meta(path, "srpo.stage")?;
     if got != fp {
+        let stage = file.meta(path, "srpo.stage")?;
         return Err(TrainError::Stage(format!(
             "{} was trained on another dataset (sha256 {got}, this one is {fp}); use another --out, or --stage {stage} --retrain to retrain only this stage",
             path.display()

@@ -99,20 +99,20 @@ impl ActionCritic for IqlCritic {
             (tape.output, g)
         });
         let [(q1, g1), (q2, g2)] = heads;
-        let mut g = Mat::zeros(a.nrows(), b);
-        let mut q_sum = 0.0f64;
-        for j in 0..b {
-            let (qj, gj) = match twin {
-                Twin::Mean => (
-                    0.5 * (q1[(0, j)] + q2[(0, j)]),
-                    (g1.column(j) + g2.column(j)) * 0.5,
-                ),
-                Twin::Min if q1[(0, j)] <= q2[(0, j)] => (q1[(0, j)], g1.column(j).into_owned()),
-                Twin::Min => (q2[(0, j)], g2.column(j).into_owned()),
-            };
-            q_sum += f64::from(qj);
-            g.set_column(j, &gj);
-        }
+        let (g, q) = match twin {
+            Twin::Mean => ((g1 + g2) * 0.5, q1.zip_map(&q2, |x, y| 0.5 * (x + y))),
+            Twin::Min => {
+                let low = q1.zip_map(&q2, f32::min);
+                let mut g = g1;
+                for j in 0..b {
+                    if q2[(0, j)] < q1[(0, j)] {
+                        g.set_column(j, &g2.column(j));
+                    }
+                }
+                (g, low)
+            }
+        };
+        let q_sum: f64 = q.iter().map(|v| f64::from(*v)).sum();
         (g, (q_sum / b as f64) as f32)
     }
 }
