@@ -245,6 +245,21 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
         stages[2]["steps"].as_u64().expect("steps") < 4000,
         "continued, not restarted"
     );
+    // provenance: the stages as they were made, not as this invocation's preset says
+    let prov = |r: &Value| {
+        let m = ModelFile::read(last_version(r)).expect("model");
+        m.info.provenance.unwrap_or_default()
+    };
+    assert!(
+        prov(&whole).contains("behavior 500x256; critic 500x256;"),
+        "{}",
+        prov(&whole)
+    );
+    assert!(
+        prov(&resumed).contains("behavior reused 500x256 seed 0; critic reused 500x256 seed 0;"),
+        "{}",
+        prov(&resumed)
+    );
     assert_eq!(
         policy_bits(&last_version(&whole)),
         policy_bits(&last_version(&resumed)),
@@ -342,6 +357,12 @@ fn upstream_checkpoints_train_only_the_policy() {
         "hopper-medium-v2's β from the table"
     );
     let upstream = read_state_dict(&behavior).expect("pth");
+    let prov = model.info.provenance.clone().unwrap_or_default();
+    assert!(
+        prov.contains(&format!("behavior loaded {}", behavior.display()))
+            && prov.contains(&format!("critic loaded {}", critic.display())),
+        "{prov}"
+    );
     let got = model.behavior.expect("behaviour component");
     for (name, t) in &upstream {
         let short = name.strip_prefix("diffusion_behavior.").unwrap_or(name);
@@ -395,10 +416,21 @@ fn a_running_server_swaps_in_each_version_the_trainer_writes() {
         assert!(Instant::now() < deadline, "no first version");
         std::thread::sleep(Duration::from_millis(20));
     }
+    // the trainer waits while the server starts, so a loaded machine cannot make it finish
+    // before the server has seen more than a version or two
+    let signal = |sig: &str| {
+        let status = Command::new("kill")
+            .args([sig, &trainer.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(status.success(), "kill {sig}");
+    };
+    signal("-STOP");
     let _server = start_server(&env, &out, "train", "block", &dir.path().join("server.log"));
     let mut client =
         srpo_client::PolicyClient::connect("train", &env.client_options(WaitMode::Block))
             .expect("connect");
+    signal("-CONT");
     let mut seen = Vec::new();
     let (ok, stdout) = {
         // follow the versions while the trainer runs

@@ -71,6 +71,10 @@ pub struct StageReport {
     pub stage: &'static str,
     /// Where the weights came from: `trained`, `reused <file>`, `loaded <file>`.
     pub source: String,
+    /// What the weights are, as the model files' provenance records them: `STEPSxBATCH` when
+    /// trained by this run, `reused STEPSxBATCH seed N` for a finished stage of an earlier run,
+    /// `loaded <file>` for a given checkpoint.
+    pub weights: String,
     /// Steps run in this invocation.
     pub steps: u64,
     /// Wall time of those steps.
@@ -126,7 +130,17 @@ pub fn train(
         None
     };
     if let (StageSel::All | StageSel::Policy, Some(b), Some(c)) = (opts.stage, &behavior, &critic) {
-        let (r, versions) = policy_stage(data, cfg, opts, &fingerprint(data, "policy"), b, c)?;
+        let weights = |stage| {
+            let r = report.stages.iter().find(|r| r.stage == stage);
+            r.map_or("?", |r| r.weights.as_str()).to_owned()
+        };
+        let upstream = format!(
+            "behavior {}; critic {}",
+            weights("behavior"),
+            weights("critic")
+        );
+        let fp = fingerprint(data, "policy");
+        let (r, versions) = policy_stage(data, cfg, opts, &fp, (b, c), upstream)?;
         report.stages.push(r);
         report.versions = versions;
     }
@@ -279,16 +293,18 @@ fn drive(
     Ok(StageReport {
         stage,
         source: "trained".into(),
+        weights: format!("{}x{}", plan.steps, plan.batch),
         steps,
         seconds,
         final_losses,
     })
 }
 
-fn reused(stage: &'static str, how: &str, path: &Path) -> StageReport {
+fn reused(stage: &'static str, how: &str, path: &Path, weights: String) -> StageReport {
     StageReport {
         stage,
         source: format!("{how} {}", path.display()),
+        weights,
         steps: 0,
         seconds: 0.0,
         final_losses: Vec::new(),
@@ -389,7 +405,11 @@ fn existing<T>(
 ) -> Result<Option<(T, StageReport)>, TrainError> {
     if let Some(path) = given {
         let sd = read_state_dict(path).map_err(|e| TrainError::Stage(e.to_string()))?;
-        return Ok(Some((load(path, sd)?, reused(stage, "loaded", path))));
+        let weights = format!("loaded {}", path.display());
+        return Ok(Some((
+            load(path, sd)?,
+            reused(stage, "loaded", path, weights),
+        )));
     }
     let finished = finished_path(&opts.out, stage);
     if !finished.exists() || opts.retrain {
@@ -397,9 +417,16 @@ fn existing<T>(
     }
     let file = StageFile::load(&finished)?;
     check_dataset(&file, &finished, fp)?;
+    let key = |k: &str| file.meta.get(k).map_or("?", String::as_str).to_owned();
+    let weights = format!(
+        "reused {}x{} seed {}",
+        key("srpo.step"),
+        key("srpo.batch"),
+        key("srpo.seed")
+    );
     Ok(Some((
         load(&finished, file.tensors)?,
-        reused(stage, "reused", &finished),
+        reused(stage, "reused", &finished, weights),
     )))
 }
 
@@ -553,6 +580,8 @@ struct VersionWriter<'a> {
     out: &'a Path,
     data: &'a Dataset,
     cfg: &'a TrainConfig,
+    /// The behaviour model's and critic's provenance (`StageReport::weights`).
+    upstream: String,
     behavior: ComponentWeights<srpo_model_format::BehaviorSpec>,
     critic: ComponentWeights<srpo_model_format::CriticSpec>,
     next: u64,
@@ -566,7 +595,7 @@ impl VersionWriter<'_> {
             .to_policy_weights()
             .map_err(|e| TrainError::Write(e.to_string()))?;
         let provenance = format!(
-            "{}; task {}; seed {}; beta {}; weighting {:?}; twin {:?}; baseline {}; behavior {}x{}; critic {}x{}; policy {}/{}x{}",
+            "{}; task {}; seed {}; beta {}; weighting {:?}; twin {:?}; baseline {}; {}; policy {}/{}x{}",
             tool(),
             cfg.task,
             cfg.seed,
@@ -574,10 +603,7 @@ impl VersionWriter<'_> {
             cfg.weighting,
             cfg.twin,
             cfg.baseline,
-            p.behavior.steps,
-            p.behavior.batch,
-            p.critic.steps,
-            p.critic.batch,
+            self.upstream,
             step,
             p.policy.steps,
             p.policy.batch
@@ -652,8 +678,8 @@ fn policy_stage(
     cfg: &TrainConfig,
     opts: &RunOptions,
     fp: &str,
-    behavior: &ScoreNet,
-    critic: &IqlCritic,
+    (behavior, critic): (&ScoreNet, &IqlCritic),
+    upstream: String,
 ) -> Result<(StageReport, Vec<(u64, PathBuf)>), TrainError> {
     const NAME: &str = "policy";
     let (s, a) = (data.obs_dim, data.act_dim);
@@ -692,6 +718,7 @@ fn policy_stage(
         out: &opts.out,
         data,
         cfg,
+        upstream,
         behavior: behavior
             .to_component()
             .map_err(|e| TrainError::Write(e.to_string()))?,
