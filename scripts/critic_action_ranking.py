@@ -1,33 +1,44 @@
-"""How much a trained critic's target twin-Q depends on the action, on 1000 dataset states:
+"""How much a trained critic's target twin-Q depends on the action, on dataset states (1000):
 Q at the data action against uniformly random and perturbed (±0.2) actions.
 
-    python scripts/critic_action_ranking.py DATASET.npz DIR/stages/critic.safetensors [...]
+    python scripts/critic_action_ranking.py DATASET.npz CRITIC.safetensors [...] [--states N]
+
+CRITIC is a trainer critic stage file (DIR/stages/critic.safetensors) or a model file.
 
 Needs numpy and srpo_client (`pip install ./client/python`). See docs/TRAINING.md."""
-import sys
+import argparse
+
 import numpy as np
-from srpo_client.reference import read_safetensors
+from srpo_client.reference import ReferenceCritic
 
-def mlp(t, p, x):
-    h = np.maximum(x @ t[p + '.0.weight'].T + t[p + '.0.bias'], 0)
-    h = np.maximum(h @ t[p + '.2.weight'].T + t[p + '.2.bias'], 0)
-    return (h @ t[p + '.4.weight'].T + t[p + '.4.bias'])[:, 0]
 
-def q(t, s, a):
-    x = np.concatenate([a, s], 1)  # upstream TwinQ takes the action first
-    return np.minimum(mlp(t, 'q0_target.q1', x), mlp(t, 'q0_target.q2', x))
+def q(critic, s, a):
+    """The lower target head, as the IQL targets use it."""
+    return critic.q(s, a)[0].min(axis=0)
 
-d = np.load(sys.argv[1])
-rng = np.random.default_rng(0)
-idx = rng.choice(len(d['observations']), 1000, replace=False)
-s, a = d['observations'][idx].astype(np.float32), d['actions'][idx].astype(np.float32)
-for path in sys.argv[2:]:
-    t, _ = read_safetensors(path)
-    qd = q(t, s, a)
-    q0 = q(t, s, np.zeros_like(a))
-    qr = np.stack([q(t, s, rng.uniform(-1, 1, a.shape).astype(np.float32)) for _ in range(32)])
-    qn = np.stack([q(t, s, np.clip(a + 0.2 * rng.standard_normal(a.shape).astype(np.float32), -1, 1)) for _ in range(32)])
-    print(f"{path}: Q(data) {qd.mean():.1f}  Q(a=0) {q0.mean():.1f}  Q(uniform) {qr.mean():.1f}"
-          f"  | spread over states {qd.std():.1f}  over uniform actions {qr.std(0).mean():.2f}"
-          f"  over data±0.2 {qn.std(0).mean():.2f}  | P(data beats uniform) {(qd[None] > qr).mean():.3f}"
-          f"  P(data beats data±0.2) {(qd[None] > qn).mean():.3f}")
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset", help="D4RL-layout .npz (observations, actions)")
+    ap.add_argument("critic", nargs="+")
+    ap.add_argument("--states", type=int, default=1000, help="dataset states drawn (seed 0)")
+    args = ap.parse_args()
+    d = np.load(args.dataset)
+    rng = np.random.default_rng(0)
+    n = len(d["observations"])
+    idx = rng.choice(n, min(args.states, n), replace=False)
+    s, a = d["observations"][idx].astype(np.float32), d["actions"][idx].astype(np.float32)
+    for path in args.critic:
+        c = ReferenceCritic(path)
+        qd = q(c, s, a)
+        q0 = q(c, s, np.zeros_like(a))
+        qr = np.stack([q(c, s, rng.uniform(-1, 1, a.shape)) for _ in range(32)])
+        qn = np.stack([q(c, s, np.clip(a + 0.2 * rng.standard_normal(a.shape), -1, 1)) for _ in range(32)])
+        print(f"{path}: Q(data) {qd.mean():.1f}  Q(a=0) {q0.mean():.1f}  Q(uniform) {qr.mean():.1f}"
+              f"  | spread over states {qd.std():.1f}  over uniform actions {qr.std(0).mean():.2f}"
+              f"  over data±0.2 {qn.std(0).mean():.2f}  | P(data beats uniform) {(qd[None] > qr).mean():.3f}"
+              f"  P(data beats data±0.2) {(qd[None] > qn).mean():.3f}")
+
+
+if __name__ == "__main__":
+    main()

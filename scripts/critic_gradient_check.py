@@ -18,42 +18,20 @@ See docs/TRAINING.md."""
 import argparse
 
 import numpy as np
-from srpo_client.reference import ReferencePolicy, read_safetensors
+from srpo_client.reference import ReferenceCritic, ReferencePolicy
 
 GAMMA = 0.99
 STEPS = [-0.3, -0.15, 0.0, 0.15, 0.3]
 
 
-def relu_mlp(t, prefix):
-    return [(t[f"{prefix}.{i}.weight"].astype(np.float64), t[f"{prefix}.{i}.bias"].astype(np.float64))
-            for i in (0, 2, 4)]
-
-
-def forward(layers, x):
-    hidden = []
-    for i, (w, b) in enumerate(layers):
-        x = x @ w.T + b
-        if i < len(layers) - 1:
-            x = np.maximum(x, 0.0)
-            hidden.append(x)
-    return x[..., 0], hidden
-
-
-def q_and_grad(heads, s, a, reduce="mean"):
-    """Q(a, s) of the heads combined by `reduce` (mean, or the lowest head) and its gradient in
-    a (upstream's TwinQ takes the action first; two hidden ReLU layers, as upstream's critic)."""
-    x = np.concatenate([a, s])
-    qs, gs = [], []
-    for layers in heads:
-        y, (h0, h1) = forward(layers, x)
-        d = layers[2][0][0] * (h1 > 0)
-        d = (d @ layers[1][0]) * (h0 > 0)
-        qs.append(y)
-        gs.append((d @ layers[0][0])[: len(a)])
+def q_and_grad(critics, s, a, reduce="mean"):
+    """Q(a, s) of the critics' target heads combined by `reduce` (their mean, or the lowest
+    head) and its gradient in a."""
+    q, g = (np.concatenate(x) for x in zip(*(c.q(s, a) for c in critics)))
     if reduce == "min":
-        i = int(np.argmin(qs))
-        return qs[i], gs[i]
-    return float(np.mean(qs)), np.mean(gs, axis=0)
+        i = int(np.argmin(q))
+        return q[i], g[i]
+    return float(q.mean()), g.mean(axis=0)
 
 
 def main():
@@ -68,16 +46,12 @@ def main():
     args = ap.parse_args()
     import gymnasium as gym
 
-    tensors, meta = read_safetensors(args.model)
-    factor = args.reward_factor or float(meta.get("srpo.reward_factor", "nan"))
+    critic = ReferenceCritic(args.model)
+    factor = args.reward_factor or critic.reward_factor
     if not np.isfinite(factor):
         ap.error(f"{args.model} has no srpo.reward_factor; give --reward-factor")
     policy = ReferencePolicy(args.model)
-    heads = [relu_mlp(tensors, f"critic.q0_target.q{i}") for i in (1, 2)]
-    for path in args.extra_critic:
-        extra, _ = read_safetensors(path)
-        heads += [relu_mlp(extra, f"q0_target.q{i}") for i in (1, 2)]
-    value = relu_mlp(tensors, "critic.vf.v")
+    critics = [critic] + [ReferenceCritic(path) for path in args.extra_critic]
     env = gym.make(args.env)
     sim = env.unwrapped
 
@@ -97,7 +71,7 @@ def main():
             obs, r, *_ = env.step(policy.act(obs))
             g += disc * r
             disc *= GAMMA
-        return g + disc * forward(value, obs)[0] / factor
+        return g + disc * critic.v(obs) / factor
 
     rng = np.random.default_rng(0)
     true = np.zeros((len(states), len(STEPS)))
@@ -105,19 +79,19 @@ def main():
     rand = np.zeros((len(states), 2))
     for i, (qpos, qvel, s) in enumerate(states):
         a0 = policy.act(s)
-        _, g = q_and_grad(heads, s, a0, args.reduce)
+        _, g = q_and_grad(critics, s, a0, args.reduce)
         g /= np.sqrt((g**2).mean()) + 1e-12
         for j, step in enumerate(STEPS):
             a = np.clip(a0 + step * g, -1, 1)
             true[i, j] = discounted(qpos, qvel, a)
-            pred[i, j] = q_and_grad(heads, s, a, args.reduce)[0] / factor
+            pred[i, j] = q_and_grad(critics, s, a, args.reduce)[0] / factor
         z = rng.standard_normal(a0.shape)
         z /= np.sqrt((z**2).mean())
         rand[i] = [discounted(qpos, qvel, np.clip(a0 + sign * 0.15 * z, -1, 1)) for sign in (1, -1)]
     base = STEPS.index(0.0)
     d_true, d_pred = true - true[:, [base]], pred - pred[:, [base]]
     print(f"{args.model}: {len(states)} states, horizon {args.horizon}, reward factor {factor},"
-          f" {len(heads)} heads, {args.reduce}")
+          f" {2 * len(critics)} heads, {args.reduce}")
     for j, step in enumerate(STEPS):
         if j != base:
             print(f"  along dQ/da x {step:+.2f} (RMS): true dG {d_true[:, j].mean():+7.2f}"
