@@ -153,6 +153,78 @@ fn a_pendulum_policy_beats_its_behaviour_data() {
     );
 }
 
+#[test]
+fn a_finished_stage_is_reused_only_on_the_same_data_with_the_same_settings() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("out");
+    let short = [
+        "--bandit",
+        "8gaussians",
+        "--bandit-samples",
+        "2000",
+        "--preset",
+        "tiny",
+        "--behavior-steps",
+        "100",
+        "--critic-steps",
+        "100",
+        "--policy-steps",
+        "100",
+    ];
+    train(&short, &out);
+    let refused = |extra: &[&str]| {
+        let o = trainer()
+            .args(short)
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .expect("runs");
+        assert!(!o.status.success(), "{extra:?} was accepted");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let err = refused(&["--stage", "policy", "--expectile", "0.95"]);
+    assert!(
+        err.contains("critic.safetensors was trained with --expectile 0.7, this run asks for 0.95")
+            && err.contains("--stage critic --retrain"),
+        "{err}"
+    );
+    let err = refused(&["--seed", "1"]); // the bandit data is drawn with the seed
+    assert!(
+        err.contains("behavior.safetensors was trained on another dataset")
+            && err.contains("--stage behavior --retrain"),
+        "{err}"
+    );
+    // retraining the critic alone makes the new setting usable; the behaviour model is kept
+    let _ = train(
+        &[
+            &short[..],
+            &["--stage", "critic", "--retrain", "--expectile", "0.95"],
+        ]
+        .concat(),
+        &out,
+    );
+    let report = train(
+        &[&short[..], &["--stage", "policy", "--expectile", "0.95"]].concat(),
+        &out,
+    );
+    let sources: Vec<_> = report["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .map(|s| {
+            s["source"]
+                .as_str()
+                .expect("source")
+                .split(' ')
+                .next()
+                .unwrap_or_default()
+                .to_owned()
+        })
+        .collect();
+    assert_eq!(sources, ["reused", "reused", "trained"], "{report}");
+}
+
 /// Policy weights of a model file, by tensor, bit for bit.
 fn policy_bits(path: &Path) -> Vec<Vec<u32>> {
     let m = ModelFile::read(path).expect("model");

@@ -176,7 +176,7 @@ fn stage_meta(
     fp: &str,
     step: u64,
 ) -> BTreeMap<String, String> {
-    BTreeMap::from([
+    let mut meta = BTreeMap::from([
         ("srpo.stage".into(), stage.into()),
         ("srpo.dataset_sha256".into(), fp.into()),
         ("srpo.steps".into(), plan.steps.to_string()),
@@ -184,7 +184,32 @@ fn stage_meta(
         ("srpo.seed".into(), cfg.seed.to_string()),
         ("srpo.step".into(), step.to_string()),
         ("srpo.tool".into(), tool()),
-    ])
+    ]);
+    meta.extend(
+        stage_settings(stage, cfg)
+            .into_iter()
+            .map(|(key, value, _)| (key.to_owned(), value)),
+    );
+    meta
+}
+
+/// The settings a stage's weights depend on besides the dataset, as (metadata key, value,
+/// flag): a finished stage or a snapshot made with other values is not reused.
+fn stage_settings(stage: &str, cfg: &TrainConfig) -> Vec<(&'static str, String, &'static str)> {
+    match stage {
+        "critic" => vec![("srpo.expectile", cfg.expectile.to_string(), "--expectile")],
+        "policy" => vec![
+            ("srpo.beta", cfg.beta.to_string(), "--beta"),
+            (
+                "srpo.weighting",
+                format!("{:?}", cfg.weighting),
+                "--weighting",
+            ),
+            ("srpo.twin", format!("{:?}", cfg.twin), "--twin"),
+            ("srpo.baseline", cfg.baseline.to_string(), "--baseline"),
+        ],
+        _ => Vec::new(),
+    }
 }
 
 fn tool() -> String {
@@ -195,15 +220,33 @@ fn tool() -> String {
     )
 }
 
-/// Checks that a stage file was made from this dataset.
-fn check_dataset(file: &StageFile, path: &Path, fp: &str) -> Result<(), TrainError> {
+/// Checks that a stage file was made from this dataset and with this run's settings for the
+/// stage (files written before a setting was recorded are taken as they are).
+fn check_origin(
+    file: &StageFile,
+    path: &Path,
+    stage: &str,
+    cfg: &TrainConfig,
+    fp: &str,
+) -> Result<(), TrainError> {
+    let retrain =
+        format!("use another --out, or --stage {stage} --retrain to retrain only this stage");
     let got = file.meta(path, "srpo.dataset_sha256")?;
     if got != fp {
-        let stage = file.meta(path, "srpo.stage")?;
         return Err(TrainError::Stage(format!(
-            "{} was trained on another dataset (sha256 {got}, this one is {fp}); use another --out, or --stage {stage} --retrain to retrain only this stage",
+            "{} was trained on another dataset (sha256 {got}, this one is {fp}); {retrain}",
             path.display()
         )));
+    }
+    for (key, want, flag) in stage_settings(stage, cfg) {
+        if let Some(got) = file.meta.get(key)
+            && *got != want
+        {
+            return Err(TrainError::Stage(format!(
+                "{} was trained with {flag} {got}, this run asks for {want}; give {flag} {got} to use it, or {retrain}",
+                path.display()
+            )));
+        }
     }
     Ok(())
 }
@@ -338,7 +381,7 @@ fn open_stream<'a>(
         return Ok((stream, 0, None));
     }
     let file = StageFile::load(&path)?;
-    check_dataset(&file, &path, fp)?;
+    check_origin(&file, &path, stage, cfg, fp)?;
     let (rng, sampler) = file.take_stream(&path, data.len())?;
     stream.rng = rng;
     if let Some(s) = sampler {
@@ -399,6 +442,7 @@ fn load_critic(
 fn existing<T>(
     stage: &'static str,
     given: Option<&PathBuf>,
+    cfg: &TrainConfig,
     opts: &RunOptions,
     fp: &str,
     load: impl Fn(&Path, BTreeMap<String, srpo_model_format::Tensor>) -> Result<T, TrainError>,
@@ -416,7 +460,7 @@ fn existing<T>(
         return Ok(None);
     }
     let file = StageFile::load(&finished)?;
-    check_dataset(&file, &finished, fp)?;
+    check_origin(&file, &finished, stage, cfg, fp)?;
     let key = |k: &str| file.meta.get(k).map_or("?", String::as_str).to_owned();
     let weights = format!(
         "reused {}x{} seed {}",
@@ -478,7 +522,7 @@ fn behavior_stage(
 ) -> Result<(ScoreNet, StageReport), TrainError> {
     const NAME: &str = "behavior";
     let dims = (data.obs_dim, data.act_dim);
-    if let Some(found) = existing(NAME, opts.behavior_ckpt.as_ref(), opts, fp, |p, t| {
+    if let Some(found) = existing(NAME, opts.behavior_ckpt.as_ref(), cfg, opts, fp, |p, t| {
         load_behavior(p, t, dims)
     })? {
         return Ok(found);
@@ -540,7 +584,7 @@ fn critic_stage(
 ) -> Result<(IqlCritic, StageReport), TrainError> {
     const NAME: &str = "critic";
     let dims = (data.obs_dim, data.act_dim);
-    if let Some(found) = existing(NAME, opts.critic_ckpt.as_ref(), opts, fp, |p, t| {
+    if let Some(found) = existing(NAME, opts.critic_ckpt.as_ref(), cfg, opts, fp, |p, t| {
         load_critic(p, t, dims)
     })? {
         return Ok(found);
