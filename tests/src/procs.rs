@@ -183,6 +183,15 @@ impl Proc {
         }
     }
 
+    /// Sends a signal (`-STOP`, `-CONT`, `-INT`, …) with kill(1); panics if it cannot.
+    pub fn signal(&self, sig: &str) {
+        let status = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status()
+            .unwrap_or_else(|e| panic!("kill {sig} {}: {e}", self.name));
+        assert!(status.success(), "kill {sig} {}", self.name);
+    }
+
     /// SIGKILL and reap.
     pub fn kill9(&mut self) {
         let _ = self.child.kill();
@@ -191,6 +200,7 @@ impl Proc {
 
     /// SIGTERM, then wait up to `timeout` for a clean exit; returns whether it exited 0.
     pub fn terminate(&mut self, timeout: Duration) -> bool {
+        // (a child that has just exited cannot be signalled; the wait below sees it)
         let _ = Command::new("kill")
             .args(["-TERM", &self.child.id().to_string()])
             .status();

@@ -281,11 +281,7 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    let status = Command::new("kill")
-        .args(["-INT", &p.child.id().to_string()])
-        .status()
-        .expect("kill");
-    assert!(status.success());
+    p.signal("-INT");
     let code = p.child.wait().expect("wait").code();
     let stderr = std::fs::read_to_string(&log).unwrap_or_default();
     assert_eq!(code, Some(130), "Ctrl-C exits 130; log:\n{stderr}");
@@ -457,6 +453,100 @@ fn upstream_checkpoints_train_only_the_policy() {
 }
 
 #[test]
+fn a_trainer_killed_inside_a_write_leaves_only_complete_versions() {
+    let env = IoxEnv::new("kill");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("models");
+    let args = [
+        "--bandit",
+        "rings",
+        "--bandit-samples",
+        "2000",
+        "--preset",
+        "tiny",
+        "--behavior-steps",
+        "50",
+        "--critic-steps",
+        "50",
+        "--policy-steps",
+        "1000000",
+        "--save-every",
+        "1",
+    ];
+    let mut cmd = trainer();
+    cmd.args(args).arg("--out").arg(&out);
+    let mut p = Proc::spawn("srpo-train", cmd, &dir.path().join("train.log"));
+    let first = out.join("model-v00000001.safetensors");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !first.exists() {
+        assert!(Instant::now() < deadline, "no first version");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // stop the trainer at random moments until one lands inside write_atomic (its temporary
+    // file is there), then kill it there
+    let temporary = |dir: &Path| {
+        std::fs::read_dir(dir).expect("dir").any(|e| {
+            let name = e.expect("entry").file_name().to_string_lossy().into_owned();
+            name.starts_with(".model-v") && name.ends_with(".tmp")
+        })
+    };
+    let mut rng = Rng::new(7);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut tries = 0;
+    loop {
+        p.signal("-STOP");
+        tries += 1;
+        if temporary(&out) {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no stop inside a write in {tries} tries"
+        );
+        p.signal("-CONT");
+        std::thread::sleep(Duration::from_micros(100 + rng.below(3000) as u64));
+    }
+    p.kill9();
+    eprintln!("stopped inside a write after {tries} tries");
+    assert!(
+        temporary(&out),
+        "the torn write is left as a temporary file"
+    );
+    let mut complete = Vec::new();
+    for e in std::fs::read_dir(&out).expect("dir") {
+        let path = e.expect("entry").path();
+        let name = path
+            .file_name()
+            .expect("name")
+            .to_string_lossy()
+            .into_owned();
+        if name.starts_with("model-v") {
+            let m = ModelFile::read(&path).unwrap_or_else(|e| panic!("{name} is complete: {e}"));
+            complete.push(m.info.model_version);
+        }
+    }
+    let newest = complete.iter().copied().max().expect("versions");
+    assert_eq!(
+        complete.len() as u64,
+        newest,
+        "versions 1..={newest}, none missing"
+    );
+    // a server started on the directory serves the newest complete version
+    let _server = start_server(&env, &out, "kill", "block", &dir.path().join("server.log"));
+    let mut client =
+        srpo_client::PolicyClient::connect("kill", &env.client_options(WaitMode::Block))
+            .expect("connect");
+    assert_eq!(client.act(&[0.0]).expect("act").model_version, newest);
+    // and the next run goes on after it (the finished stages are reused)
+    let next = train(
+        &[&args[..6], &["--stage", "policy", "--policy-steps", "10"]].concat(),
+        &out,
+    );
+    let v = next["versions"].as_array().expect("versions");
+    assert_eq!(v[0]["version"], newest + 1, "{next}");
+}
+
+#[test]
 fn a_running_server_swaps_in_each_version_the_trainer_writes() {
     let env = IoxEnv::new("train");
     let dir = tempfile::tempdir().expect("tempdir");
@@ -490,19 +580,12 @@ fn a_running_server_swaps_in_each_version_the_trainer_writes() {
     }
     // the trainer waits while the server starts, so a loaded machine cannot make it finish
     // before the server has seen more than a version or two
-    let signal = |sig: &str| {
-        let status = Command::new("kill")
-            .args([sig, &trainer.child.id().to_string()])
-            .status()
-            .expect("kill");
-        assert!(status.success(), "kill {sig}");
-    };
-    signal("-STOP");
+    trainer.signal("-STOP");
     let _server = start_server(&env, &out, "train", "block", &dir.path().join("server.log"));
     let mut client =
         srpo_client::PolicyClient::connect("train", &env.client_options(WaitMode::Block))
             .expect("connect");
-    signal("-CONT");
+    trainer.signal("-CONT");
     let mut seen = Vec::new();
     let (ok, stdout) = {
         // follow the versions while the trainer runs
