@@ -453,7 +453,7 @@ fn upstream_checkpoints_train_only_the_policy() {
 }
 
 #[test]
-fn a_trainer_killed_inside_a_write_leaves_only_complete_versions() {
+fn a_trainer_killed_inside_a_write_leaves_only_complete_versions_and_holds_its_stage() {
     let env = IoxEnv::new("kill");
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("models");
@@ -506,8 +506,21 @@ fn a_trainer_killed_inside_a_write_leaves_only_complete_versions() {
         p.signal("-CONT");
         std::thread::sleep(Duration::from_micros(100 + rng.below(3000) as u64));
     }
-    p.kill9();
     eprintln!("stopped inside a write after {tries} tries");
+    // while it holds the policy stage, a second run into the same directory is refused
+    let again = trainer()
+        .args(&args[..6])
+        .args(["--stage", "policy", "--out"])
+        .arg(&out)
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        !again.status.success()
+            && err.contains("policy.lock: another srpo-train is training the policy stage"),
+        "{err}"
+    );
+    p.kill9();
     assert!(
         temporary(&out),
         "the torn write is left as a temporary file"
@@ -537,13 +550,26 @@ fn a_trainer_killed_inside_a_write_leaves_only_complete_versions() {
         srpo_client::PolicyClient::connect("kill", &env.client_options(WaitMode::Block))
             .expect("connect");
     assert_eq!(client.act(&[0.0]).expect("act").model_version, newest);
-    // and the next run goes on after it (the finished stages are reused)
+    // the next run (the kill released the lock) removes the temporary file once it is stale
+    // and goes on after the newest version (the finished stages are reused)
+    for e in std::fs::read_dir(&out).expect("dir") {
+        let path = e.expect("entry").path();
+        if path.to_string_lossy().ends_with(".tmp") {
+            let status = Command::new("touch")
+                .args(["-d", "2 minutes ago"])
+                .arg(&path)
+                .status()
+                .expect("touch");
+            assert!(status.success());
+        }
+    }
     let next = train(
         &[&args[..6], &["--stage", "policy", "--policy-steps", "10"]].concat(),
         &out,
     );
     let v = next["versions"].as_array().expect("versions");
     assert_eq!(v[0]["version"], newest + 1, "{next}");
+    assert!(!temporary(&out), "the stale temporary file is removed");
 }
 
 #[test]

@@ -33,6 +33,30 @@ pub fn finished_path(out: &Path, stage: &str) -> PathBuf {
     stage_dir(out).join(format!("{stage}.safetensors"))
 }
 
+/// Takes `stages/<stage>.lock` (an advisory lock the kernel drops when the process ends, however
+/// it ends) for as long as the returned file lives, so two runs never train the same stage of one
+/// output directory at once; the policy stage's lock also covers the model versions it numbers.
+pub fn lock_stage(out: &Path, stage: &str) -> Result<std::fs::File, TrainError> {
+    let dir = stage_dir(out);
+    std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+    let path = dir.join(format!("{stage}.lock"));
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| TrainError::io(&path, e))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(TrainError::Stage(format!(
+            "{}: another srpo-train is training the {stage} stage in {}; wait for it, or use another --out",
+            path.display(),
+            out.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
+    }
+}
+
 /// `stages/<stage>.resume.safetensors`: the snapshot of an unfinished stage.
 pub fn resume_path(out: &Path, stage: &str) -> PathBuf {
     stage_dir(out).join(format!("{stage}.resume.safetensors"))

@@ -40,7 +40,8 @@ use srpo_train::stages::policy::{Twin, Weighting};
 /// version every --save-every policy steps and at the end, numbered after the highest version
 /// already there; stages/{behavior,critic}.safetensors (finished stages, reused by later runs
 /// on the same data with the same stage settings: a β sweep trains only the policy); stages/*.resume.safetensors (snapshots,
-/// also written on Ctrl-C; continue with --resume); train/*.csv and train/*.png (losses).
+/// also written on Ctrl-C; continue with --resume); stages/*.lock (held while a run trains that
+/// stage: two runs never train the same stage of one DIR); train/*.csv and train/*.png (losses).
 /// Datasets generated in Rust.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum Builtin {

@@ -19,7 +19,7 @@ use srpo_nn::optim::Cosine;
 use srpo_nn::rng::Rng;
 
 use crate::TrainError;
-use crate::checkpoint::{StageFile, finished_path, resume_path};
+use crate::checkpoint::{StageFile, finished_path, lock_stage, resume_path};
 use crate::config::{StagePlan, TrainConfig};
 use crate::data::{Dataset, Sampler};
 use crate::report::StageLog;
@@ -530,6 +530,7 @@ fn behavior_stage(
     if opts.stage == StageSel::Policy {
         return Err(missing_stage(NAME, &opts.out, "--behavior-ckpt"));
     }
+    let _lock = lock_stage(&opts.out, NAME)?;
     let plan = cfg.preset.behavior;
     let mut rng = stage_rng(cfg.seed, 1);
     let mut st = BehaviorStage::new(cfg.preset.behavior_spec, dims.0, dims.1, 3e-4, &mut rng);
@@ -592,6 +593,7 @@ fn critic_stage(
     if opts.stage == StageSel::Policy {
         return Err(missing_stage(NAME, &opts.out, "--critic-ckpt"));
     }
+    let _lock = lock_stage(&opts.out, NAME)?;
     let plan = cfg.preset.critic;
     let iql = IqlConfig {
         tau: cfg.expectile,
@@ -726,6 +728,8 @@ fn policy_stage(
     upstream: String,
 ) -> Result<(StageReport, Vec<(u64, PathBuf)>), TrainError> {
     const NAME: &str = "policy";
+    let _lock = lock_stage(&opts.out, NAME)?;
+    remove_stale_temporaries(&opts.out)?;
     let (s, a) = (data.obs_dim, data.act_dim);
     let plan = cfg.preset.policy;
     let srpo = SrpoConfig {
@@ -814,6 +818,26 @@ fn check_dims(path: &Path, got: (usize, usize), want: (usize, usize)) -> Result<
             want.0,
             want.1
         )));
+    }
+    Ok(())
+}
+
+/// Removes the temporary files (`.model-vN.safetensors.XXXXXX.tmp`) of model versions whose
+/// write was cut off by a crash. Only those older than a minute: a version is written in
+/// milliseconds, so no writer (e.g. `srpo-model import` into the same directory) still holds one.
+fn remove_stale_temporaries(dir: &Path) -> Result<(), TrainError> {
+    let minute = std::time::Duration::from_secs(60);
+    for e in std::fs::read_dir(dir).map_err(|e| TrainError::io(dir, e))? {
+        let e = e.map_err(|e| TrainError::io(dir, e))?;
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        let stale = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .is_ok_and(|t| t.elapsed().is_ok_and(|age| age > minute));
+        if name.starts_with(".model-v") && name.ends_with(".tmp") && stale {
+            std::fs::remove_file(e.path()).map_err(|err| TrainError::io(&e.path(), err))?;
+        }
     }
     Ok(())
 }
