@@ -154,6 +154,25 @@ fn a_pendulum_policy_beats_its_behaviour_data() {
 }
 
 #[test]
+fn the_long_help_explains_the_stages_the_defaults_and_the_output_directory() {
+    let o = Command::new(cargo_bin("srpo-train", "srpo-train"))
+        .arg("--help")
+        .output()
+        .expect("runs");
+    let help = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success());
+    for want in [
+        "Stages (SRPO_SPEC",
+        "The defaults are the official code's",
+        "Output in --out DIR",
+        "stages/*.lock",
+        "--reward-factor",
+    ] {
+        assert!(help.contains(want), "--help lacks {want:?}:\n{help}");
+    }
+}
+
+#[test]
 fn a_finished_stage_is_reused_only_on_the_same_data_with_the_same_settings() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("out");

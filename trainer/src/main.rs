@@ -25,6 +25,13 @@ use srpo_train::envs::pendulum;
 use srpo_train::run::{RunOptions, StageSel, train};
 use srpo_train::stages::policy::{Twin, Weighting};
 
+/// Datasets generated in Rust.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Builtin {
+    /// Pendulum-v1, 150 episodes, half noisy expert, half random actions.
+    PendulumMedium,
+}
+
 /// Train an SRPO policy offline and write it as versioned model files.
 ///
 /// Stages (SRPO_SPEC §4–§6): a diffusion behaviour model (ScoreNet, ε-MSE on the VP-SDE), an
@@ -42,13 +49,6 @@ use srpo_train::stages::policy::{Twin, Weighting};
 /// on the same data with the same stage settings: a β sweep trains only the policy); stages/*.resume.safetensors (snapshots,
 /// also written on Ctrl-C; continue with --resume); stages/*.lock (held while a run trains that
 /// stage: two runs never train the same stage of one DIR); train/*.csv and train/*.png (losses).
-/// Datasets generated in Rust.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum Builtin {
-    /// Pendulum-v1, 150 episodes, half noisy expert, half random actions.
-    PendulumMedium,
-}
-
 #[derive(Debug, Parser)]
 #[command(name = "srpo-train", version, about, long_about)]
 struct Cli {
