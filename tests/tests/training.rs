@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -39,6 +39,18 @@ fn train(args: &[&str], out: &Path) -> Value {
         String::from_utf8_lossy(&o.stderr)
     );
     serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("report: {e}"))
+}
+
+/// Runs the trainer expecting it to refuse; returns its stderr.
+fn train_refused(args: &[&str], out: &Path) -> String {
+    let o = trainer()
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap_or_else(|e| panic!("running srpo-train: {e}"));
+    assert!(!o.status.success(), "srpo-train {args:?} was accepted");
+    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn last_version(report: &Value) -> PathBuf {
@@ -191,17 +203,7 @@ fn a_finished_stage_is_reused_only_on_the_same_data_with_the_same_settings() {
         "100",
     ];
     train(&short, &out);
-    let refused = |extra: &[&str]| {
-        let o = trainer()
-            .args(short)
-            .args(extra)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .expect("runs");
-        assert!(!o.status.success(), "{extra:?} was accepted");
-        String::from_utf8_lossy(&o.stderr).into_owned()
-    };
+    let refused = |extra: &[&str]| train_refused(&[&short[..], extra].concat(), &out);
     let err = refused(&["--stage", "policy", "--expectile", "0.95"]);
     assert!(
         err.contains("critic.safetensors was trained with --expectile 0.7, this run asks for 0.95")
@@ -456,17 +458,20 @@ fn upstream_checkpoints_train_only_the_policy() {
         assert_eq!(got.get(short).map(|g| &g.data), Some(&t.data), "{name}");
     }
     // a checkpoint with other dims is refused, naming the file
-    let bad = trainer()
-        .args(["--bandit", "rings", "--preset", "tiny", "--behavior-ckpt"])
-        .arg(&behavior)
-        .arg("--out")
-        .arg(dir.path().join("bad"))
-        .stdout(Stdio::null())
-        .output()
-        .expect("runs");
-    let err = String::from_utf8_lossy(&bad.stderr);
+    let ckpt = behavior.to_str().expect("utf-8");
+    let err = train_refused(
+        &[
+            "--bandit",
+            "rings",
+            "--preset",
+            "tiny",
+            "--behavior-ckpt",
+            ckpt,
+        ],
+        &dir.path().join("bad"),
+    );
     assert!(
-        !bad.status.success() && err.contains("behavior_hopper_seed0.pth") && err.contains("11/3"),
+        err.contains("behavior_hopper_seed0.pth") && err.contains("11/3"),
         "{err}"
     );
 }
@@ -527,16 +532,9 @@ fn a_trainer_killed_inside_a_write_leaves_only_complete_versions_and_holds_its_s
     }
     eprintln!("stopped inside a write after {tries} tries");
     // while it holds the policy stage, a second run into the same directory is refused
-    let again = trainer()
-        .args(&args[..6])
-        .args(["--stage", "policy", "--out"])
-        .arg(&out)
-        .output()
-        .expect("runs");
-    let err = String::from_utf8_lossy(&again.stderr);
+    let err = train_refused(&[&args[..6], &["--stage", "policy"]].concat(), &out);
     assert!(
-        !again.status.success()
-            && err.contains("policy.lock: another srpo-train is training the policy stage"),
+        err.contains("policy.lock: another srpo-train is training the policy stage"),
         "{err}"
     );
     p.kill9();

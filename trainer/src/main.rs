@@ -46,9 +46,10 @@ enum Builtin {
 /// Output in --out DIR: model-vNNNNNNNN.safetensors (policy + behaviour model + critic), a new
 /// version every --save-every policy steps and at the end, numbered after the highest version
 /// already there; stages/{behavior,critic}.safetensors (finished stages, reused by later runs
-/// on the same data with the same stage settings: a β sweep trains only the policy); stages/*.resume.safetensors (snapshots,
-/// also written on Ctrl-C; continue with --resume); stages/*.lock (held while a run trains that
-/// stage: two runs never train the same stage of one DIR); train/*.csv and train/*.png (losses).
+/// on the same data with the same stage settings: a β sweep trains only the policy);
+/// stages/*.resume.safetensors (snapshots, also written on Ctrl-C; continue with --resume);
+/// stages/*.lock (held while a run trains that stage: two runs never train the same stage of
+/// one DIR); train/*.csv and train/*.png (losses).
 #[derive(Debug, Parser)]
 #[command(name = "srpo-train", version, about, long_about)]
 struct Cli {

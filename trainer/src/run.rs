@@ -831,11 +831,14 @@ fn remove_stale_temporaries(dir: &Path) -> Result<(), TrainError> {
         let e = e.map_err(|e| TrainError::io(dir, e))?;
         let name = e.file_name();
         let name = name.to_string_lossy();
+        if !(name.starts_with(".model-v") && name.ends_with(".tmp")) {
+            continue;
+        }
         let stale = e
             .metadata()
             .and_then(|m| m.modified())
             .is_ok_and(|t| t.elapsed().is_ok_and(|age| age > minute));
-        if name.starts_with(".model-v") && name.ends_with(".tmp") && stale {
+        if stale {
             std::fs::remove_file(e.path()).map_err(|err| TrainError::io(&e.path(), err))?;
         }
     }
