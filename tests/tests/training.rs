@@ -25,14 +25,19 @@ fn trainer() -> Command {
     c
 }
 
-/// Runs the trainer to completion; returns its JSON report.
-fn train(args: &[&str], out: &Path) -> Value {
-    let o = trainer()
+/// Runs the trainer on `args` into `out` until it exits.
+fn run_trainer(args: &[&str], out: &Path) -> std::process::Output {
+    trainer()
         .args(args)
         .arg("--out")
         .arg(out)
         .output()
-        .unwrap_or_else(|e| panic!("running srpo-train: {e}"));
+        .unwrap_or_else(|e| panic!("running srpo-train: {e}"))
+}
+
+/// Runs the trainer to completion; returns its JSON report.
+fn train(args: &[&str], out: &Path) -> Value {
+    let o = run_trainer(args, out);
     assert!(
         o.status.success(),
         "srpo-train {args:?} failed:\n{}",
@@ -43,12 +48,7 @@ fn train(args: &[&str], out: &Path) -> Value {
 
 /// Runs the trainer expecting it to refuse; returns its stderr.
 fn train_refused(args: &[&str], out: &Path) -> String {
-    let o = trainer()
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap_or_else(|e| panic!("running srpo-train: {e}"));
+    let o = run_trainer(args, out);
     assert!(!o.status.success(), "srpo-train {args:?} was accepted");
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
