@@ -6,7 +6,7 @@ use std::time::{Instant, SystemTime};
 use anyhow::{Context, Result, bail};
 use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_pth, read_state_dict};
 use srpo_model_format::{
-    FormatError, ModelFile, ModelInfo, default_file_name, hex_sha256, rfc3339_utc,
+    FormatError, ModelFile, ModelInfo, VersionLock, default_file_name, hex_sha256, rfc3339_utc,
 };
 use srpo_policy::{Kernel, Policy};
 
@@ -165,7 +165,9 @@ pub struct ImportArgs {
     /// Directory to write `model-vNNNNNNNN.safetensors` into (created if missing).
     #[arg(long)]
     out: PathBuf,
-    /// Model version; default: one more than the highest valid version already in DIR.
+    /// Model version; default: one above every version already in DIR (any model file's header,
+    /// any model-vN name), so a server watching DIR serves it. Numbered under DIR's version
+    /// lock, which srpo-train takes too.
     #[arg(long)]
     version: Option<u64>,
     /// Hidden-layer activation (SRPO: relu).
@@ -182,35 +184,14 @@ pub struct ImportArgs {
     force: bool,
 }
 
-/// The highest valid model version among the `.safetensors` files of `dir` (0 if none).
-fn highest_version(dir: &Path) -> Result<u64> {
-    let mut best = 0;
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
-        Err(e) => return Err(e).with_context(|| format!("listing {}", dir.display())),
-    };
-    for entry in entries {
-        let path = entry?.path();
-        let hidden = path
-            .file_name()
-            .is_some_and(|n| n.to_string_lossy().starts_with('.'));
-        if hidden || path.extension().is_none_or(|e| e != "safetensors") {
-            continue;
-        }
-        if let Ok(m) = ModelFile::read(&path) {
-            best = best.max(m.info.model_version);
-        }
-    }
-    Ok(best)
-}
-
 pub fn import(a: &ImportArgs) -> Result<()> {
     let sd = read_state_dict(&a.state_dict)?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    // held until the file is in place, so a trainer writing into the same directory never
+    // picks the same number
+    let lock = VersionLock::acquire(&a.out)?;
     let version = match a.version {
         Some(v) => v,
-        None => highest_version(&a.out)? + 1,
+        None => lock.next_version()?,
     };
     let opts = ImportOptions {
         info: ModelInfo {
@@ -236,6 +217,7 @@ pub fn import(a: &ImportArgs) -> Result<()> {
         );
     }
     model.write_atomic(&dest)?;
+    drop(lock);
     // read back through the full validator: what we wrote is what a server will load
     let back = ModelFile::read(&dest)?;
     let p = &back.policy;

@@ -14,10 +14,12 @@
 //!
 //! [`write_atomic`] replaces a file so that a concurrent reader sees either the old or the new
 //! file, never a partial one. [`import`] turns PyTorch state_dicts (`.safetensors` or `.pth`)
-//! into model files.
+//! into model files. [`dir`] numbers new versions in a model directory ([`VersionLock`]) and
+//! says which of its files a server considers ([`is_candidate`]).
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod dir;
 mod error;
 pub mod import;
 mod read;
@@ -25,6 +27,7 @@ pub mod schema;
 mod weights;
 mod write;
 
+pub use dir::{VersionLock, is_candidate};
 pub use error::{FormatError, ParseError, WeightsError, WriteError};
 pub use read::{ModelFile, hex_sha256};
 pub use schema::{Activation, BehaviorSpec, CriticSpec, Limits, ModelInfo};

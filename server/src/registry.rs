@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Instant, SystemTime};
 
 use arc_swap::ArcSwap;
-use srpo_model_format::{FormatError, ModelFile};
+use srpo_model_format::{FormatError, ModelFile, is_candidate};
 
 use crate::access::Access;
 use crate::actor::{Actor, ActorConfig, PrepareError};
@@ -78,18 +78,6 @@ pub enum ControlError {
         /// What went wrong.
         reason: String,
     },
-}
-
-/// Whether a directory entry can be a model file: not hidden (writers' temp files and editor
-/// swap files start with `.`), not a temp or backup file, and a `.safetensors` file.
-pub fn is_candidate(path: &Path) -> bool {
-    let Some(name) = path.file_name().map(|n| n.to_string_lossy()) else {
-        return false;
-    };
-    !name.starts_with('.')
-        && !name.ends_with(".tmp")
-        && !name.ends_with('~')
-        && name.ends_with(".safetensors")
 }
 
 /// What identifies a file's content cheaply: a rewrite changes at least one of these; owner
@@ -643,29 +631,5 @@ fn reason_of(e: &FormatError) -> String {
     match e {
         FormatError::Invalid { error, .. } => error.to_string(),
         other => other.to_string(),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::is_candidate;
-    use std::path::Path;
-
-    #[test]
-    fn temp_swap_and_hidden_files_are_never_candidates() {
-        for name in ["model-v00000001.safetensors", "policy.safetensors"] {
-            assert!(is_candidate(Path::new(name)), "{name}");
-        }
-        for name in [
-            ".model-v00000002.safetensors.Xy12.tmp", // write_atomic's temp file
-            ".model.safetensors.swp",                // vim
-            "model.safetensors~",                    // emacs backup
-            "model.safetensors.tmp",
-            "model.safetensors.part",
-            ".hidden.safetensors",
-            "notes.txt",
-        ] {
-            assert!(!is_candidate(Path::new(name)), "{name}");
-        }
     }
 }

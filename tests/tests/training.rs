@@ -681,3 +681,83 @@ fn a_running_server_swaps_in_each_version_the_trainer_writes() {
         "versions only increase: {seen:?}"
     );
 }
+
+/// Every version in a model directory gets its own number, above every version already there
+/// whatever its file name, while the trainer and `srpo-model import` write into it side by side.
+#[test]
+fn the_trainer_and_import_number_versions_above_every_version_in_the_directory() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("models");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    // a file whose name says nothing, holding version 9: a server would serve it over 1..8
+    srpo_tests::tiny_full_model(9, 1)
+        .write_atomic(out.join("policy.safetensors"))
+        .expect("write");
+    let mut cmd = trainer();
+    cmd.args([
+        "--bandit",
+        "rings",
+        "--bandit-samples",
+        "2000",
+        "--preset",
+        "tiny",
+        "--behavior-steps",
+        "200",
+        "--critic-steps",
+        "200",
+        "--policy-steps",
+        "1000",
+        "--save-every",
+        "100",
+    ])
+    .arg("--out")
+    .arg(&out);
+    let mut trainer = Proc::spawn("srpo-train", cmd, &dir.path().join("train.log"));
+    let mut imports = 0;
+    while trainer.child.try_wait().expect("wait").is_none() || imports < 3 {
+        srpo_tests::procs::import_hopper(&out);
+        imports += 1;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let log = || std::fs::read_to_string(dir.path().join("train.log")).unwrap_or_default();
+    assert!(
+        trainer.child.wait().expect("wait").success(),
+        "trainer failed: {}",
+        log()
+    );
+    let mut versions = Vec::new();
+    for e in std::fs::read_dir(&out).expect("dir") {
+        let path = e.expect("entry").path();
+        if !srpo_model_format::is_candidate(&path) {
+            continue;
+        }
+        let v = ModelFile::read(&path)
+            .expect("every file is valid")
+            .info
+            .model_version;
+        let name = path
+            .file_name()
+            .expect("name")
+            .to_string_lossy()
+            .into_owned();
+        if name != "policy.safetensors" {
+            assert_eq!(
+                name,
+                srpo_model_format::default_file_name(v),
+                "name and header agree"
+            );
+        }
+        versions.push(v);
+    }
+    versions.sort_unstable();
+    let trained = versions.len() - 1 - imports;
+    assert!(
+        trained >= 10,
+        "the trainer wrote its versions: {versions:?}"
+    );
+    assert_eq!(
+        versions,
+        (9..9 + versions.len() as u64).collect::<Vec<_>>(),
+        "one number each, all above 9 ({imports} imports)"
+    );
+}

@@ -35,7 +35,8 @@ pub fn finished_path(out: &Path, stage: &str) -> PathBuf {
 
 /// Takes `stages/<stage>.lock` (an advisory lock the kernel drops when the process ends, however
 /// it ends) for as long as the returned file lives, so two runs never train the same stage of one
-/// output directory at once; the policy stage's lock also covers the model versions it numbers.
+/// output directory at once. (Model versions are numbered under the directory's own
+/// [`srpo_model_format::VersionLock`], which `srpo-model import` takes too.)
 pub fn lock_stage(out: &Path, stage: &str) -> Result<std::fs::File, TrainError> {
     let dir = stage_dir(out);
     std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;

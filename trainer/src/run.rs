@@ -12,7 +12,7 @@ use srpo_model_format::import::{
     behavior_from_state_dict, critic_from_state_dict, read_state_dict,
 };
 use srpo_model_format::{
-    ComponentWeights, ModelFile, ModelInfo, default_file_name, hex_sha256, rfc3339_utc,
+    ComponentWeights, ModelFile, ModelInfo, VersionLock, default_file_name, hex_sha256, rfc3339_utc,
 };
 use srpo_nn::nets::{IqlCritic, Mlp, ScoreNet};
 use srpo_nn::optim::Cosine;
@@ -630,13 +630,17 @@ struct VersionWriter<'a> {
     upstream: String,
     behavior: ComponentWeights<srpo_model_format::BehaviorSpec>,
     critic: ComponentWeights<srpo_model_format::CriticSpec>,
-    next: u64,
     written: Vec<(u64, PathBuf)>,
 }
 
 impl VersionWriter<'_> {
+    /// Writes the next version: numbered above every version in the directory (another writer's
+    /// too) under the directory's [`VersionLock`].
     fn write(&mut self, policy: &Mlp, step: u64) -> Result<(), TrainError> {
         let (cfg, p) = (self.cfg, &self.cfg.preset);
+        let write_err = |e: srpo_model_format::WriteError| TrainError::Write(e.to_string());
+        let lock = VersionLock::acquire(self.out).map_err(write_err)?;
+        let version = lock.next_version().map_err(write_err)?;
         let weights = policy
             .to_policy_weights()
             .map_err(|e| TrainError::Write(e.to_string()))?;
@@ -655,7 +659,7 @@ impl VersionWriter<'_> {
             p.policy.batch
         );
         let info = ModelInfo {
-            model_version: self.next,
+            model_version: version,
             created_at: Some(rfc3339_utc(std::time::SystemTime::now())),
             dataset: Some(self.data.name.clone()),
             provenance: Some(provenance),
@@ -675,12 +679,9 @@ impl VersionWriter<'_> {
         let mut model = ModelFile::new(info, weights);
         model.behavior = Some(self.behavior.clone());
         model.critic = Some(self.critic.clone());
-        let path = self.out.join(default_file_name(self.next));
-        model
-            .write_atomic(&path)
-            .map_err(|e| TrainError::Write(e.to_string()))?;
-        self.written.push((self.next, path));
-        self.next += 1;
+        let path = self.out.join(default_file_name(version));
+        model.write_atomic(&path).map_err(write_err)?;
+        self.written.push((version, path));
         Ok(())
     }
 }
@@ -729,7 +730,10 @@ fn policy_stage(
 ) -> Result<(StageReport, Vec<(u64, PathBuf)>), TrainError> {
     const NAME: &str = "policy";
     let _lock = lock_stage(&opts.out, NAME)?;
-    remove_stale_temporaries(&opts.out)?;
+    // a version is written in milliseconds: an older temporary is a crashed write's
+    VersionLock::acquire(&opts.out)
+        .and_then(|l| l.remove_stale_temporaries(std::time::Duration::from_secs(60)))
+        .map_err(|e| TrainError::Write(e.to_string()))?;
     let (s, a) = (data.obs_dim, data.act_dim);
     let plan = cfg.preset.policy;
     let srpo = SrpoConfig {
@@ -773,7 +777,6 @@ fn policy_stage(
         critic: critic
             .to_component(s, a)
             .map_err(|e| TrainError::Write(e.to_string()))?,
-        next: next_version(&opts.out)?,
         written: Vec::new(),
     };
     let mut runner = PolicyRunner {
@@ -820,48 +823,6 @@ fn check_dims(path: &Path, got: (usize, usize), want: (usize, usize)) -> Result<
         )));
     }
     Ok(())
-}
-
-/// Removes the temporary files (`.model-vN.safetensors.XXXXXX.tmp`) of model versions whose
-/// write was cut off by a crash. Only those older than a minute: a version is written in
-/// milliseconds, so no writer (e.g. `srpo-model import` into the same directory) still holds one.
-fn remove_stale_temporaries(dir: &Path) -> Result<(), TrainError> {
-    let minute = std::time::Duration::from_secs(60);
-    for e in std::fs::read_dir(dir).map_err(|e| TrainError::io(dir, e))? {
-        let e = e.map_err(|e| TrainError::io(dir, e))?;
-        let name = e.file_name();
-        let name = name.to_string_lossy();
-        if !(name.starts_with(".model-v") && name.ends_with(".tmp")) {
-            continue;
-        }
-        let stale = e
-            .metadata()
-            .and_then(|m| m.modified())
-            .is_ok_and(|t| t.elapsed().is_ok_and(|age| age > minute));
-        if stale {
-            std::fs::remove_file(e.path()).map_err(|err| TrainError::io(&e.path(), err))?;
-        }
-    }
-    Ok(())
-}
-
-/// One above the highest `model-vNNNNNNNN.safetensors` already in `dir` (1 if none).
-pub fn next_version(dir: &Path) -> Result<u64, TrainError> {
-    let mut top = 0u64;
-    for e in std::fs::read_dir(dir).map_err(|e| TrainError::io(dir, e))? {
-        let e = e.map_err(|e| TrainError::io(dir, e))?;
-        let name = e.file_name();
-        let v = name.to_str().and_then(|n| {
-            n.strip_prefix("model-v")?
-                .strip_suffix(".safetensors")?
-                .parse::<u64>()
-                .ok()
-        });
-        if let Some(v) = v {
-            top = top.max(v);
-        }
-    }
-    Ok(top + 1)
 }
 
 #[cfg(test)]
