@@ -62,10 +62,7 @@ impl VersionLock {
     /// Creates `dir` if needed and waits for its lock. Writers hold it for one numbering and one
     /// write, so the wait is short.
     pub fn acquire(dir: &Path) -> Result<Self, WriteError> {
-        let io = |p: &Path| {
-            let p = p.to_path_buf();
-            move |error| WriteError::Io { path: p, error }
-        };
+        let io = WriteError::at;
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let path = dir.join(VERSION_LOCK_FILE);
         let file = std::fs::OpenOptions::new()
@@ -86,16 +83,8 @@ impl VersionLock {
     /// watching the directory serves the new file.
     pub fn next_version(&self) -> Result<u64, WriteError> {
         let mut top = 0u64;
-        for entry in std::fs::read_dir(&self.dir).map_err(|error| WriteError::Io {
-            path: self.dir.clone(),
-            error,
-        })? {
-            let path = entry
-                .map_err(|error| WriteError::Io {
-                    path: self.dir.clone(),
-                    error,
-                })?
-                .path();
+        for entry in std::fs::read_dir(&self.dir).map_err(WriteError::at(&self.dir))? {
+            let path = entry.map_err(WriteError::at(&self.dir))?.path();
             if !is_candidate(&path) {
                 continue;
             }
@@ -118,10 +107,7 @@ impl VersionLock {
     /// crash cut off. Only those older than `age`: a writer that does not take this lock (a
     /// library user calling [`crate::write_atomic`] directly) may still be writing a younger one.
     pub fn remove_stale_temporaries(&self, age: Duration) -> Result<usize, WriteError> {
-        let io = |p: &Path| {
-            let p = p.to_path_buf();
-            move |error| WriteError::Io { path: p, error }
-        };
+        let io = WriteError::at;
         let mut removed = 0;
         for entry in std::fs::read_dir(&self.dir).map_err(io(&self.dir))? {
             let entry = entry.map_err(io(&self.dir))?;

@@ -264,3 +264,11 @@ pub enum WriteError {
         error: std::io::Error,
     },
 }
+
+impl WriteError {
+    /// `map_err` adapter: an I/O error at `path`.
+    pub(crate) fn at(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> WriteError + use<> {
+        let path = path.to_path_buf();
+        move |error| WriteError::Io { path, error }
+    }
+}

@@ -213,10 +213,7 @@ fn header_len(bytes: &[u8]) -> Result<usize, WriteError> {
 /// a hidden temp file (`.NAME.XXXX.tmp`) in the same directory, written, set to mode 0644,
 /// fsynced, renamed over `path`, then the directory fsynced so the rename survives a crash.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
-    let io = |p: &Path| {
-        let p = p.to_path_buf();
-        move |error| WriteError::Io { path: p, error }
-    };
+    let io = WriteError::at;
     let name = path.file_name().ok_or_else(|| WriteError::Io {
         path: path.to_path_buf(),
         error: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file path"),
