@@ -44,8 +44,9 @@ enum Builtin {
 /// algorithm says so.
 ///
 /// Output in --out DIR: model-vNNNNNNNN.safetensors (policy + behaviour model + critic), a new
-/// version every --save-every policy steps and at the end, numbered after the highest version
-/// already there; stages/{behavior,critic}.safetensors (finished stages, reused by later runs
+/// version every --save-every policy steps and at the end, numbered above every version already
+/// in DIR (whoever wrote it; under DIR/.srpo-versions.lock, which srpo-model import takes too,
+/// so the two never pick the same number); stages/{behavior,critic}.safetensors (finished stages, reused by later runs
 /// on the same data with the same stage settings: a β sweep trains only the policy);
 /// stages/*.resume.safetensors (snapshots, also written on Ctrl-C; continue with --resume);
 /// stages/*.lock (held while a run trains that stage: two runs never train the same stage of
