@@ -135,33 +135,12 @@ impl PackedLinear {
     }
 }
 
-/// Mish in place, in AVX2 registers when the CPU has them (8 lanes instead of the baseline
-/// build's 4: the sampler's 1024-wide activations are a tenth of its time).
-#[allow(unsafe_code)]
-pub fn mish_in_place(x: &mut Mat) {
-    let x = x.as_mut_slice();
-    #[cfg(target_arch = "x86_64")]
-    if detect() == Kernel::Avx2Fma {
-        // SAFETY: the CPU reports AVX2 and FMA.
-        unsafe { avx2::mish(x) };
-        return;
-    }
-    crate::layers::mish_slice(x);
-}
-
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
     use std::arch::x86_64::*;
 
     use super::{MR, NR, PackedLinear};
-
-    /// # Safety
-    /// The CPU must support AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn mish(x: &mut [f32]) {
-        crate::layers::mish_slice(x);
-    }
 
     /// # Safety
     /// The CPU must support AVX2 and FMA; `x` holds `in × n` and `y` holds `out × n` values,

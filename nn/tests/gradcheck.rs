@@ -210,8 +210,4 @@ fn score_net_backward_matches_finite_differences_with_dropout() {
         )
     };
     check_params(&net, ScoreNet::params_mut, loss, "score_net");
-    // evaluation mode is the same network without masks
-    let eval = net.forward(&x, &t, &s);
-    let taped = net.forward_tape(&x, &t, &s, None).output;
-    assert_eq!(eval, taped);
 }

@@ -44,6 +44,27 @@ fn packed_score_net_equals_forward_with_repeated_time_and_state() {
 }
 
 #[test]
+fn the_tapeless_score_net_forward_equals_the_taped_one() {
+    let mut rng = Rng::new(5);
+    let spec = BehaviorSpec {
+        fourier: 16,
+        cond: 32,
+        hidden: 64,
+        blocks: 3,
+        ff: 128,
+    };
+    let (s_dim, a_dim, batch) = (7, 3, 33);
+    let net = ScoreNet::init(spec, s_dim, a_dim, &mut rng);
+    let x = randn(a_dim, batch, &mut rng);
+    let s = randn(s_dim, batch, &mut rng);
+    let t: Vec<f32> = (0..batch)
+        .map(|j| 0.02 + 0.96 * j as f32 / batch as f32)
+        .collect();
+    let taped = net.forward_tape(&x, &t, &s, None).output;
+    assert_close(&net.forward(&x, &t, &s), &taped, "eval forward");
+}
+
+#[test]
 fn packed_mlp_equals_forward() {
     let mut rng = Rng::new(4);
     let net = Mlp::init(

@@ -13,37 +13,18 @@ const PARALLEL_ELEMENTS: usize = 1 << 18;
 /// Applies `act` to every element of the pre-activation `x`.
 pub fn activation_forward(act: Activation, x: &Mat) -> Mat {
     let mut y = x.clone();
-    if x.len() < PARALLEL_ELEMENTS {
-        apply(act, y.as_mut_slice());
-    } else {
-        y.as_mut_slice()
-            .par_chunks_mut(PARALLEL_ELEMENTS / 4)
-            .for_each(|y| apply(act, y));
-    }
+    activation_in_place(act, &mut y);
     y
 }
 
-/// Applies `act` to every element of `x` in place, on the calling thread (the sampler's
-/// allocation-free inference path; its batches are small).
+/// Applies `act` to every element of `x` in place (large matrices split over the rayon pool).
 pub fn activation_in_place(act: Activation, x: &mut Mat) {
-    apply(act, x.as_mut_slice());
-}
-
-/// Mish over a buffer (the inference path calls it from code compiled for wider vectors).
-#[inline(always)]
-pub(crate) fn mish_slice(x: &mut [f32]) {
-    x.iter_mut().for_each(|v| *v = mish(*v));
-}
-
-/// One loop per activation, so each vectorises.
-fn apply(act: Activation, x: &mut [f32]) {
-    match act {
-        Activation::Identity => {}
-        Activation::Mish => x.iter_mut().for_each(|v| *v = mish(*v)),
-        Activation::Relu => x
-            .iter_mut()
-            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
-        other => x.iter_mut().for_each(|v| *v = other.apply(*v)),
+    let x = x.as_mut_slice();
+    if x.len() < PARALLEL_ELEMENTS {
+        apply(act, x);
+    } else {
+        x.par_chunks_mut(PARALLEL_ELEMENTS / 4)
+            .for_each(|x| apply(act, x));
     }
 }
 
@@ -54,20 +35,106 @@ pub fn activation_backward(act: Activation, x: &Mat, dy: &Mat) -> Mat {
         let xs = x.as_slice();
         let d = dx.as_mut_slice();
         if d.len() < PARALLEL_ELEMENTS {
-            d.iter_mut()
-                .zip(xs)
-                .for_each(|(g, &x)| *g *= derivative(act, x));
+            scale_by_derivative(act, d, xs);
         } else {
             d.par_chunks_mut(PARALLEL_ELEMENTS / 4)
                 .zip(xs.par_chunks(PARALLEL_ELEMENTS / 4))
-                .for_each(|(g, x)| {
-                    g.iter_mut()
-                        .zip(x)
-                        .for_each(|(g, &x)| *g *= derivative(act, x))
-                });
+                .for_each(|(g, x)| scale_by_derivative(act, g, x));
         }
     }
     dx
+}
+
+/// Whether the element-wise loops run in AVX2 registers (8 lanes instead of the baseline
+/// build's 4; Mish and its derivative are a tenth of a training step on the baseline loops).
+/// Rust never fuses a multiply and an add on its own, so both builds give the same bits.
+fn wide() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static WIDE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *WIDE.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// `act` over a buffer.
+#[allow(unsafe_code)]
+fn apply(act: Activation, x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the CPU reports AVX2 and FMA.
+        unsafe { avx2::apply(act, x) };
+        return;
+    }
+    apply_loops(act, x);
+}
+
+/// `g ⊙= act'(x)`.
+#[allow(unsafe_code)]
+fn scale_by_derivative(act: Activation, g: &mut [f32], x: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the CPU reports AVX2 and FMA.
+        unsafe { avx2::scale_by_derivative(act, g, x) };
+        return;
+    }
+    derivative_loop(act, g, x);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    use super::{Activation, apply_loops, derivative_loop};
+
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn apply(act: Activation, x: &mut [f32]) {
+        apply_loops(act, x);
+    }
+
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn scale_by_derivative(act: Activation, g: &mut [f32], x: &[f32]) {
+        derivative_loop(act, g, x);
+    }
+}
+
+/// One loop per activation, so each vectorises (inlined into each build of [`apply`]).
+#[inline(always)]
+fn apply_loops(act: Activation, x: &mut [f32]) {
+    match act {
+        Activation::Identity => {}
+        Activation::Mish => x.iter_mut().for_each(|v| *v = mish(*v)),
+        Activation::Relu => x
+            .iter_mut()
+            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
+        other => x.iter_mut().for_each(|v| *v = other.apply(*v)),
+    }
+}
+
+/// One loop per activation's derivative (inlined into each build of [`scale_by_derivative`]).
+#[inline(always)]
+fn derivative_loop(act: Activation, g: &mut [f32], x: &[f32]) {
+    match act {
+        Activation::Mish => g
+            .iter_mut()
+            .zip(x)
+            .for_each(|(g, &x)| *g *= derivative(Activation::Mish, x)),
+        Activation::Relu => g
+            .iter_mut()
+            .zip(x)
+            .for_each(|(g, &x)| *g *= derivative(Activation::Relu, x)),
+        other => g
+            .iter_mut()
+            .zip(x)
+            .for_each(|(g, &x)| *g *= derivative(other, x)),
+    }
 }
 
 /// Mish with one exp: tanh(ln(1 + eˣ)) = n(n + 2)/(n(n + 2) + 2), n = eˣ (equal to
@@ -104,6 +171,7 @@ fn exp(x: f32) -> f32 {
     if x < -87.3 { 0.0 } else { e * scale }
 }
 
+#[inline(always)]
 fn derivative(act: Activation, x: f32) -> f32 {
     match act {
         Activation::Relu => {

@@ -39,8 +39,8 @@ impl LayerNorm {
         let mut xhat = x.clone();
         let mut inv_std = Vec::with_capacity(x.ncols());
         for mut col in xhat.column_iter_mut() {
-            let mean = col.iter().sum::<f32>() / n;
-            let var = col.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+            let mean = lane_sum(col.as_slice(), |v| v) / n;
+            let var = lane_sum(col.as_slice(), |v| (v - mean) * (v - mean)) / n;
             let is = 1.0 / (var + self.eps).sqrt();
             for v in col.iter_mut() {
                 *v = (*v - mean) * is;

@@ -71,6 +71,15 @@ impl Linear {
         gemm(1.0, &self.w.value, Op::N, x, Op::N, 1.0, y);
     }
 
+    /// `y += W x + b` (a residual connection without a temporary).
+    pub fn forward_add(&self, x: &Mat, y: &mut Mat) {
+        gemm(1.0, &self.w.value, Op::N, x, Op::N, 1.0, y);
+        let b = self.b.value.as_slice();
+        for mut col in y.column_iter_mut() {
+            col.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+        }
+    }
+
     /// Accumulates `dW += dy xᵀ` and `db += Σ dy` for the input `x` of the forward pass.
     pub fn backward_params(&mut self, x: &Mat, dy: &Mat) {
         gemm(1.0, dy, Op::N, x, Op::T, 1.0, &mut self.w.grad);

@@ -12,7 +12,6 @@ mod fourier;
 mod layer_norm;
 mod linear;
 
-pub(crate) use activation::mish_slice;
 pub use activation::{activation_backward, activation_forward, activation_in_place};
 pub use dropout::Dropout;
 pub use fourier::GaussianFourier;

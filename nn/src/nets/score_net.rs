@@ -13,7 +13,7 @@ use crate::layers::{
     Dropout, GaussianFourier, LayerNorm, LayerNormCache, Linear, Param, activation_backward,
     activation_forward, activation_in_place,
 };
-use crate::packed::{PackedLinear, mish_in_place};
+use crate::packed::PackedLinear;
 use crate::rng::Rng;
 use crate::tensor::{Mat, vstack};
 
@@ -180,10 +180,10 @@ impl PackedScoreNet {
         for (ln, fc1, fc2) in &self.blocks {
             ln.forward_into(&w.h, &mut w.ln);
             fc1.forward_into(&w.ln, &mut w.f1);
-            mish_in_place(&mut w.f1);
+            activation_in_place(MISH, &mut w.f1);
             fc2.forward_add(&w.f1, &mut w.h);
         }
-        mish_in_place(&mut w.h);
+        activation_in_place(MISH, &mut w.h);
         self.out_fc.forward_into(&w.h, &mut w.output);
         &w.output
     }
@@ -241,9 +241,25 @@ impl ScoreNet {
         self.cond2.forward(&activation_forward(MISH, &c1))
     }
 
-    /// ε̂ in evaluation mode (dropout off) for `x_t [act, B]`, `t [B]`, `s [obs, B]`.
+    /// ε̂ in evaluation mode (dropout off) for `x_t [act, B]`, `t [B]`, `s [obs, B]`: what the
+    /// policy stage asks the frozen model every step. Keeps no tape (two activation buffers
+    /// reused across the blocks); equal to [`ScoreNet::forward_tape`]'s output up to summation
+    /// rounding.
     pub fn forward(&self, x_t: &Mat, t: &[f32], s: &Mat) -> Mat {
-        self.run(x_t, t, s, None).output
+        let mut c = self.cond0.forward(&self.embed.forward(t));
+        activation_in_place(MISH, &mut c);
+        let input = vstack(&[x_t, s, &self.cond2.forward(&c)]);
+        let mut h = self.fc.forward(&input);
+        let mut ln = Mat::zeros(h.nrows(), h.ncols());
+        let mut f1 = Mat::zeros(self.spec.ff, h.ncols());
+        for b in &self.blocks {
+            b.layer_norm.forward_into(&h, &mut ln);
+            b.fc1.forward_into(&ln, &mut f1);
+            activation_in_place(MISH, &mut f1);
+            b.fc2.forward_add(&f1, &mut h);
+        }
+        activation_in_place(MISH, &mut h);
+        self.out_fc.forward(&h)
     }
 
     /// Forward pass keeping what [`ScoreNet::backward`] needs; `train` draws dropout masks.
