@@ -69,9 +69,8 @@ impl StageFile {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
         }
-        let bytes = state_dict_to_bytes(&self.tensors, &self.meta)
-            .map_err(|e| TrainError::Write(e.to_string()))?;
-        write_atomic(path, &bytes).map_err(|e| TrainError::Write(e.to_string()))
+        let bytes = state_dict_to_bytes(&self.tensors, &self.meta)?;
+        Ok(write_atomic(path, &bytes)?)
     }
 
     /// Reads a file written by [`StageFile::save`].

@@ -68,6 +68,12 @@ pub enum TrainError {
     },
 }
 
+impl From<srpo_model_format::WriteError> for TrainError {
+    fn from(e: srpo_model_format::WriteError) -> Self {
+        TrainError::Write(e.to_string())
+    }
+}
+
 impl TrainError {
     /// An I/O error at `path`.
     pub fn io(path: &Path, error: std::io::Error) -> Self {

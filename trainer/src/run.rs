@@ -638,9 +638,8 @@ impl VersionWriter<'_> {
     /// too) under the directory's [`VersionLock`].
     fn write(&mut self, policy: &Mlp, step: u64) -> Result<(), TrainError> {
         let (cfg, p) = (self.cfg, &self.cfg.preset);
-        let write_err = |e: srpo_model_format::WriteError| TrainError::Write(e.to_string());
-        let lock = VersionLock::acquire(self.out).map_err(write_err)?;
-        let version = lock.next_version().map_err(write_err)?;
+        let lock = VersionLock::acquire(self.out)?;
+        let version = lock.next_version()?;
         let weights = policy
             .to_policy_weights()
             .map_err(|e| TrainError::Write(e.to_string()))?;
@@ -680,7 +679,7 @@ impl VersionWriter<'_> {
         model.behavior = Some(self.behavior.clone());
         model.critic = Some(self.critic.clone());
         let path = self.out.join(default_file_name(version));
-        model.write_atomic(&path).map_err(write_err)?;
+        model.write_atomic(&path)?;
         self.written.push((version, path));
         Ok(())
     }
@@ -731,9 +730,8 @@ fn policy_stage(
     const NAME: &str = "policy";
     let _lock = lock_stage(&opts.out, NAME)?;
     // a version is written in milliseconds: an older temporary is a crashed write's
-    VersionLock::acquire(&opts.out)
-        .and_then(|l| l.remove_stale_temporaries(std::time::Duration::from_secs(60)))
-        .map_err(|e| TrainError::Write(e.to_string()))?;
+    VersionLock::acquire(&opts.out)?
+        .remove_stale_temporaries(std::time::Duration::from_secs(60))?;
     let (s, a) = (data.obs_dim, data.act_dim);
     let plan = cfg.preset.policy;
     let srpo = SrpoConfig {
