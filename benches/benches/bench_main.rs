@@ -5,5 +5,6 @@ mod benchmarks;
 criterion::criterion_main!(
     benchmarks::forward::benches,
     benchmarks::format::benches,
-    benchmarks::sampler::benches
+    benchmarks::sampler::benches,
+    benchmarks::training::benches
 );

@@ -1,3 +1,4 @@
 pub mod format;
 pub mod forward;
 pub mod sampler;
+pub mod training;
