@@ -91,14 +91,24 @@ fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right(
     );
     let mut sub = ActionSubscriber::connect("st/actions", &opts(env, WaitMode::Spin))
         .unwrap_or_else(|e| panic!("{e}"));
+    // a dropped publisher's unread samples are gone (iceoryx2 semantics, STREAMING.md): each
+    // thread holds its publisher until every action has been collected
+    let collected = Arc::new(std::sync::Barrier::new(SOURCES as usize + 1));
     let publishers: Vec<_> = (1..=SOURCES)
         .map(|s| {
             let (obs, o) = (obs.clone(), opts(env, WaitMode::Block));
+            let collected = collected.clone();
             std::thread::spawn(move || {
-                let mut p = ObservationPublisher::connect("st/obs", s, &o)
-                    .unwrap_or_else(|e| panic!("{e}"));
-                for x in &obs[(s - 1) as usize] {
-                    p.publish(x).unwrap_or_else(|e| panic!("source {s}: {e}"));
+                let published = ObservationPublisher::connect("st/obs", s, &o).and_then(|mut p| {
+                    for x in &obs[(s - 1) as usize] {
+                        p.publish(x)?;
+                    }
+                    Ok(p)
+                });
+                // at the barrier even on an error, so the collector never waits forever
+                collected.wait();
+                if let Err(e) = published {
+                    panic!("source {s}: {e}");
                 }
             })
         })
@@ -118,6 +128,7 @@ fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right(
             Err(e) => panic!("{e}"),
         }
     }
+    collected.wait();
     for p in publishers {
         p.join().unwrap_or_else(|_| panic!("a publisher panicked"));
     }
