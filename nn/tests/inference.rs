@@ -19,9 +19,11 @@ fn assert_close(a: &Mat, b: &Mat, what: &str) {
     }
 }
 
-#[test]
-fn packed_score_net_equals_forward_with_repeated_time_and_state() {
-    let mut rng = Rng::new(3);
+const S_DIM: usize = 7;
+const A_DIM: usize = 3;
+
+/// A ScoreNet small enough for exact comparisons, on `S_DIM` / `A_DIM`.
+fn small_score_net(rng: &mut Rng) -> ScoreNet {
     let spec = BehaviorSpec {
         fourier: 16,
         cond: 32,
@@ -29,8 +31,14 @@ fn packed_score_net_equals_forward_with_repeated_time_and_state() {
         blocks: 3,
         ff: 128,
     };
-    let (s_dim, a_dim, batch) = (7, 3, 20);
-    let net = ScoreNet::init(spec, s_dim, a_dim, &mut rng);
+    ScoreNet::init(spec, S_DIM, A_DIM, rng)
+}
+
+#[test]
+fn packed_score_net_equals_forward_with_repeated_time_and_state() {
+    let mut rng = Rng::new(3);
+    let (s_dim, a_dim, batch) = (S_DIM, A_DIM, 20);
+    let net = small_score_net(&mut rng);
     let x = randn(a_dim, batch, &mut rng);
     let s: Vec<f32> = (0..s_dim).map(|_| rng.normal()).collect();
     let packed = PackedScoreNet::new(&net);
@@ -46,15 +54,8 @@ fn packed_score_net_equals_forward_with_repeated_time_and_state() {
 #[test]
 fn the_tapeless_score_net_forward_equals_the_taped_one() {
     let mut rng = Rng::new(5);
-    let spec = BehaviorSpec {
-        fourier: 16,
-        cond: 32,
-        hidden: 64,
-        blocks: 3,
-        ff: 128,
-    };
-    let (s_dim, a_dim, batch) = (7, 3, 33);
-    let net = ScoreNet::init(spec, s_dim, a_dim, &mut rng);
+    let (s_dim, a_dim, batch) = (S_DIM, A_DIM, 33);
+    let net = small_score_net(&mut rng);
     let x = randn(a_dim, batch, &mut rng);
     let s = randn(s_dim, batch, &mut rng);
     let t: Vec<f32> = (0..batch)
