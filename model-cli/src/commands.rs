@@ -186,16 +186,10 @@ pub struct ImportArgs {
 
 pub fn import(a: &ImportArgs) -> Result<()> {
     let sd = read_state_dict(&a.state_dict)?;
-    // held until the file is in place, so a trainer writing into the same directory never
-    // picks the same number
-    let lock = VersionLock::acquire(&a.out)?;
-    let version = match a.version {
-        Some(v) => v,
-        None => lock.next_version()?,
-    };
     let opts = ImportOptions {
         info: ModelInfo {
-            model_version: version,
+            // numbered below, under the directory's lock, once every check has passed
+            model_version: a.version.unwrap_or(1),
             created_at: Some(rfc3339_utc(SystemTime::now())),
             dataset: a.dataset.clone(),
             provenance: Some(format!(
@@ -208,14 +202,34 @@ pub fn import(a: &ImportArgs) -> Result<()> {
         activation: a.activation.parse().map_err(anyhow::Error::msg)?,
         output_activation: a.output_activation.parse().map_err(anyhow::Error::msg)?,
     };
-    let model = model_from_state_dict(&a.state_dict, sd, &opts)?;
-    let dest = a.out.join(default_file_name(version));
-    if dest.exists() && !a.force {
-        bail!(
-            "{} already exists (version {version}); pass --force to replace it or --version to pick another",
-            dest.display()
-        );
+    let mut model = model_from_state_dict(&a.state_dict, sd, &opts)?;
+    // every check a server makes, in memory, before DIR, its lock or a version number is
+    // touched: a refused import leaves DIR exactly as it was
+    model
+        .to_checked_bytes()
+        .with_context(|| format!("{}", a.state_dict.display()))?;
+    let exists = |version| {
+        let dest = a.out.join(default_file_name(version));
+        if dest.exists() && !a.force {
+            bail!(
+                "{} already exists (version {version}); pass --force to replace it or --version to pick another",
+                dest.display()
+            );
+        }
+        Ok(dest)
+    };
+    if let Some(v) = a.version {
+        exists(v)?;
     }
+    // held until the file is in place, so a trainer writing into the same directory never
+    // picks the same number
+    let lock = VersionLock::acquire(&a.out)?;
+    let version = match a.version {
+        Some(v) => v,
+        None => lock.next_version()?,
+    };
+    model.info.model_version = version;
+    let dest = exists(version)?;
     model.write_atomic(&dest)?;
     drop(lock);
     // read back through the full validator: what we wrote is what a server will load

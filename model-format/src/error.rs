@@ -255,6 +255,10 @@ pub enum WriteError {
         /// What is wrong.
         reason: String,
     },
+    /// The serialised model fails the reader's own checks (a NaN or infinite weight, say): it
+    /// is not written, since no reader would load it.
+    #[error("the model would not load, so it is not written: {0}")]
+    Refused(ParseError),
     /// Creating, writing, syncing or renaming failed.
     #[error("writing {}: {error}", path.display())]
     Io {

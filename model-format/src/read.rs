@@ -222,7 +222,7 @@ fn container_error(e: safetensors::SafeTensorError, header: &[u8], available: us
 }
 
 /// serde_json keeps the last of two equal keys; a model file must not say two things at once.
-fn duplicate_top_level_key(header: &[u8]) -> Result<Option<String>, ParseError> {
+pub(crate) fn duplicate_top_level_key(header: &[u8]) -> Result<Option<String>, ParseError> {
     struct Keys;
     impl<'de> Visitor<'de> for Keys {
         type Value = Option<String>;

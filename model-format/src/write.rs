@@ -30,9 +30,18 @@ impl ModelFile {
         canonical_header(serialize(&tensors, meta)?)
     }
 
-    /// Serialises and writes to `path` with [`write_atomic`].
+    /// [`to_bytes`](Self::to_bytes), then every check [`ModelFile::parse`] makes: the bytes
+    /// a reader would refuse are [`WriteError::Refused`], so nothing unloadable is written.
+    pub fn to_checked_bytes(&self) -> Result<Vec<u8>, WriteError> {
+        let bytes = self.to_bytes()?;
+        ModelFile::parse(&bytes).map_err(WriteError::Refused)?;
+        Ok(bytes)
+    }
+
+    /// Serialises, checks ([`to_checked_bytes`](Self::to_checked_bytes)) and writes to `path`
+    /// with [`write_atomic`].
     pub fn write_atomic(&self, path: impl AsRef<Path>) -> Result<(), WriteError> {
-        write_atomic(path.as_ref(), &self.to_bytes()?)
+        write_atomic(path.as_ref(), &self.to_checked_bytes()?)
     }
 
     fn metadata(&self) -> Result<HashMap<String, String>, WriteError> {

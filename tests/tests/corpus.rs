@@ -2,11 +2,14 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::Path;
+use std::process::Command;
 
 use safetensors::Dtype;
 use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_state_dict};
 use srpo_model_format::schema::keys;
 use srpo_model_format::{Limits, ModelFile, ModelInfo, ParseError};
+use srpo_tests::procs::cargo_bin;
 use srpo_tests::{
     RawTensor, Rng, explode, hopper_dir, raw_safetensors, raw_safetensors_opt, tiny_full_model,
 };
@@ -679,4 +682,106 @@ fn a_claimed_gigabyte_dim_is_refused_before_allocation() {
         assert!(err.to_string().contains("obs_dim"), "{err}");
     });
     assert!(info.bytes_max < 1 << 20, "{} bytes", info.bytes_max);
+}
+
+/// Every file of a directory with its bytes: what a refused import must leave untouched.
+fn snapshot(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| {
+            let path = e.unwrap_or_else(|e| panic!("{e}")).path();
+            let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+            let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{e}"));
+            (name.unwrap_or_default(), bytes)
+        })
+        .collect()
+}
+
+/// `srpo-model import FILE --out DIR`: (success, stderr).
+fn import(file: &Path, out: &Path) -> (bool, String) {
+    let o = Command::new(cargo_bin("srpo-model-cli", "srpo-model"))
+        .arg("import")
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap_or_else(|e| panic!("srpo-model import: {e}"));
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// `srpo-model import` of every committed hostile state_dict (`testdata/hostile-state-dicts`,
+/// with the field each error must name) and of every committed hostile model file: refused
+/// with a message naming the file, before anything reaches the output directory (no file, no
+/// lock, no version number used, a missing directory not created); what it does accept is a
+/// file the full validator loads. `srpo-model inspect` refuses every hostile state_dict too.
+#[test]
+fn a_refused_import_leaves_the_output_directory_exactly_as_it_was() {
+    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let models = dir.path().join("models");
+    let missing = dir.path().join("never-created");
+    let corpus = srpo_tests::testdata().join("hostile-state-dicts");
+    let manifest: BTreeMap<String, Option<String>> = serde_json::from_slice(
+        &std::fs::read(corpus.join("manifest.json")).unwrap_or_else(|e| panic!("{e}")),
+    )
+    .unwrap_or_else(|e| panic!("manifest.json: {e}"));
+    // the controls import: the hostile variants fail for their fault, not for the base
+    for (name, _) in manifest.iter().filter(|(_, field)| field.is_none()) {
+        let (ok, err) = import(&corpus.join(name), &models);
+        assert!(ok, "{name}: {err}");
+    }
+    let before = snapshot(&models);
+    assert!(before.contains_key(".srpo-versions.lock"), "{before:?}");
+    let mut refused = 0;
+    for (name, field) in manifest.iter().filter_map(|(n, f)| Some((n, f.as_ref()?))) {
+        let path = corpus.join(name);
+        for out in [&models, &missing] {
+            let (ok, err) = import(&path, out);
+            assert!(!ok, "{name}: accepted");
+            assert!(
+                err.contains(&path.display().to_string()) && err.contains(field.as_str()),
+                "{name}: the message names neither the file nor `{field}`: {err}"
+            );
+        }
+        assert_eq!(snapshot(&models), before, "{name} changed the directory");
+        assert!(!missing.exists(), "{name} created the output directory");
+        let inspect = Command::new(cargo_bin("srpo-model-cli", "srpo-model"))
+            .arg("inspect")
+            .arg(&path)
+            .output()
+            .unwrap_or_else(|e| panic!("srpo-model inspect: {e}"));
+        assert!(!inspect.status.success(), "inspect accepted {name}");
+        refused += 1;
+    }
+    assert!(refused >= 10, "only {refused} hostile state_dicts");
+    let hostile = srpo_tests::testdata().join("hostile");
+    let (mut accepted, mut total) = (0, 0);
+    for e in std::fs::read_dir(&hostile).unwrap_or_else(|e| panic!("{e}")) {
+        let path = e.unwrap_or_else(|e| panic!("{e}")).path();
+        total += 1;
+        let (ok, err) = import(&path, &models);
+        if ok {
+            // a valid plain state_dict (no model-file metadata to contradict it)
+            let after = snapshot(&models);
+            let new: Vec<&String> = after.keys().filter(|k| !before.contains_key(*k)).collect();
+            assert_eq!(new.len(), 1, "{}: {new:?}", path.display());
+            let written = models.join(new[0]);
+            ModelFile::read(&written).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            std::fs::remove_file(&written).unwrap_or_else(|e| panic!("{e}"));
+            accepted += 1;
+        } else {
+            assert!(
+                err.contains(&path.display().to_string()),
+                "the message does not name the file: {err}"
+            );
+        }
+        assert_eq!(snapshot(&models), before, "{}", path.display());
+    }
+    eprintln!(
+        "{refused} hostile state_dicts and {} of {total} hostile model files refused by import",
+        total - accepted
+    );
+    assert!(accepted <= 2, "{accepted} hostile model files imported");
 }

@@ -13,12 +13,13 @@ mod state_dict;
 pub use pth::read_pth;
 pub use state_dict::{
     ImportOptions, behavior_from_state_dict, critic_from_state_dict, model_from_state_dict,
-    read_safetensors_state_dict, read_safetensors_with_metadata,
+    read_safetensors_with_metadata,
 };
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::schema::keys;
 use crate::weights::Tensor;
 
 /// Why a state_dict could not be imported.
@@ -59,15 +60,26 @@ pub enum ImportError {
     },
 }
 
-/// Reads a state_dict from `.safetensors` or `.pth` (PyTorch zip), told apart by content.
+/// Reads a state_dict from `.safetensors` or `.pth` (PyTorch zip), told apart by content. A
+/// `.safetensors` file whose metadata has model-file keys must be a valid model file.
 pub fn read_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>, ImportError> {
     let bytes = std::fs::read(path).map_err(|error| ImportError::Io {
         path: path.to_path_buf(),
         error,
     })?;
     if bytes.starts_with(b"PK\x03\x04") {
-        read_pth(path, &bytes)
-    } else {
-        read_safetensors_state_dict(path, &bytes)
+        return read_pth(path, &bytes);
     }
+    let (tensors, meta) = read_safetensors_with_metadata(path, &bytes)?;
+    // a model file (or a state_dict that says it is one) is read as one: import never takes
+    // a file that a server and `srpo-model inspect` refuse, e.g. one whose checksum fails
+    if let Some(key) = meta.keys().find(|k| keys::RESERVED.contains(&k.as_str())) {
+        crate::ModelFile::parse(&bytes).map_err(|e| ImportError::Container {
+            path: path.to_path_buf(),
+            reason: format!(
+                "its metadata has the model-file key `{key}`, but it is not a valid model file: {e}"
+            ),
+        })?;
+    }
+    Ok(tensors)
 }

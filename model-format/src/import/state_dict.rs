@@ -6,7 +6,7 @@ use std::path::Path;
 use safetensors::{Dtype, SafeTensors};
 
 use super::ImportError;
-use crate::read::ModelFile;
+use crate::read::{ModelFile, duplicate_top_level_key};
 use crate::schema::{
     Activation, BEHAVIOR_PREFIX, BehaviorSpec, CRITIC_PREFIX, CriticSpec, Limits, ModelInfo,
     SRPO_POLICY_PREFIX,
@@ -34,14 +34,6 @@ impl Default for ImportOptions {
     }
 }
 
-/// Reads a plain safetensors state_dict (metadata, if any, is ignored). Only F32 tensors.
-pub fn read_safetensors_state_dict(
-    path: &Path,
-    bytes: &[u8],
-) -> Result<BTreeMap<String, Tensor>, ImportError> {
-    read_safetensors_with_metadata(path, bytes).map(|(t, _)| t)
-}
-
 /// Free-form string metadata of a safetensors file.
 pub type Metadata = BTreeMap<String, String>;
 
@@ -54,8 +46,20 @@ pub fn read_safetensors_with_metadata(
         path: path.to_path_buf(),
         reason,
     };
-    let (_, header) = SafeTensors::read_metadata(bytes)
+    let (header_len, header) = SafeTensors::read_metadata(bytes)
         .map_err(|e| container(format!("not a safetensors or .pth file: {e}")))?;
+    // safetensors keeps the last of two equal names, PyTorch's loader may keep another: a
+    // file that two tools read differently is refused
+    let json = bytes.get(8..8 + header_len).unwrap_or_default();
+    match duplicate_top_level_key(json) {
+        Ok(Some(name)) => {
+            return Err(container(format!(
+                "tensor `{name}` appears more than once in the header"
+            )));
+        }
+        Ok(None) => {}
+        Err(e) => return Err(container(format!("header: {e}"))),
+    }
     let meta: BTreeMap<String, String> = header
         .metadata()
         .as_ref()
