@@ -296,7 +296,11 @@ impl PolicyClient {
             .request_user_header::<RequestHeader>()
             .open()
             .map_err(|e| match e {
-                RequestResponseOpenError::DoesNotExist => gone(),
+                // no server now: never started, gone, or a replacement half way through
+                // creating the service while the old one's is being removed
+                RequestResponseOpenError::DoesNotExist
+                | RequestResponseOpenError::IsMarkedForDestruction
+                | RequestResponseOpenError::HangsInCreation => gone(),
                 other => ClientError::Ipc(format!("opening {:?}: {other:?}", self.names.policy)),
             })?;
         let read = |key: &str| -> Option<String> {
@@ -363,7 +367,7 @@ impl PolicyClient {
                 .open()
                 .map_err(|e| match e {
                     // a server still starting (or one that died) has not got it yet
-                    EventOpenError::DoesNotExist => gone(),
+                    EventOpenError::DoesNotExist | EventOpenError::HangsInCreation => gone(),
                     other => ClientError::Ipc(format!("opening event {n:?}: {other:?}")),
                 })
         };

@@ -190,8 +190,8 @@ impl ObservationPublisher {
 
     /// Publishes one observation, or a batch of up to [`MAX_BATCH`] (`obs` row-major
     /// `[count, obs_dim]`), stamped now; returns its sequence number. If the server's buffer
-    /// is full it retries until the timeout ([`ClientError::Timeout`]): an observation is
-    /// never dropped silently. [`ClientError::ServerGone`] if no server subscribes.
+    /// is full it retries (yielding, then sleeping up to 1 ms between tries) until the timeout
+    /// ([`ClientError::Timeout`]): an observation is never dropped silently. [`ClientError::ServerGone`] if no server subscribes.
     pub fn publish(&mut self, obs: &[f32]) -> Result<u64, ClientError> {
         self.publish_at(obs, unix_now_ns())
     }
@@ -215,6 +215,7 @@ impl ObservationPublisher {
             timestamp_unix_ns,
         };
         let start = Instant::now();
+        let mut full = 0u32;
         loop {
             let mut sample = self
                 .publisher
@@ -237,13 +238,26 @@ impl ObservationPublisher {
             if start.elapsed() >= self.timeout {
                 return Err(ClientError::Timeout(self.timeout));
             }
-            // the server's buffer is full: let it catch up
-            std::thread::yield_now();
+            // the server's buffer is full: let it catch up, yielding at first, then sleeping
+            // (a publisher that only yields keeps a core busy that the server may need)
+            full += 1;
+            backoff(full);
         }
         if self.wake_service.dynamic_config().number_of_listeners() > 0 {
             self.wake.notify().map_err(ipc("waking the server"))?;
         }
         Ok(self.seq)
+    }
+}
+
+/// The `n`-th wait for a full buffer: a few yields, then sleeps doubling from 20 µs to 1 ms.
+fn backoff(n: u32) {
+    const YIELDS: u32 = 8;
+    if n <= YIELDS {
+        std::thread::yield_now();
+    } else {
+        let micros = 20u64 << (n - YIELDS - 1).min(6);
+        std::thread::sleep(Duration::from_micros(micros.min(1000)));
     }
 }
 

@@ -6,12 +6,19 @@ pub mod procs;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
+use std::time::Duration;
 
 use serde::Deserialize;
 use srpo_model_format::{
     Activation, BehaviorSpec, ComponentWeights, CriticSpec, Limits, Linear, ModelFile, ModelInfo,
     ObsNorm, PolicyWeights, Tensor,
 };
+
+/// How long a test waits for something that must happen (a server up, a version served, a
+/// count reached, a child finished) before calling it a hang. Every wait polls and returns as
+/// soon as its condition holds, so this is never a latency assumption: a slow or loaded machine
+/// passes, only later. Figures belong in benchmarks.
+pub const HANG: Duration = Duration::from_secs(300);
 
 /// The repository's `testdata/` directory.
 pub fn testdata() -> PathBuf {

@@ -289,10 +289,10 @@ pub fn spawn_server(
     Proc::spawn("srpo-server", cmd, log)
 }
 
-/// Waits (up to 20 s) until the server of `service` answers a status request; panics with
-/// its log if it exits or never comes up.
+/// Waits (up to [`crate::HANG`]) until the server of `service` answers a status request;
+/// panics with its log if it exits or never comes up.
 pub fn wait_for_server(env: &IoxEnv, service: &str, p: &mut Proc, log: &Path) {
-    let deadline = Instant::now() + Duration::from_secs(20);
+    let deadline = Instant::now() + crate::HANG;
     while Instant::now() < deadline {
         if let Ok(Some(status)) = p.child.try_wait() {
             panic!(

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use srpo_client::{PolicyClient, WaitMode};
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 use srpo_tests::procs::{IoxEnv, cargo_bin, start_server};
-use srpo_tests::{Rng, random_policy};
+use srpo_tests::{HANG, Rng, random_policy};
 
 /// Runs one scenario; returns its JSON report (and fails with its logs if it did not pass).
 fn torture(args: &[&str]) -> serde_json::Value {
@@ -121,7 +121,9 @@ fn a_short_soak_with_swaps_loses_nothing_and_does_not_grow() {
     ]);
     assert_eq!(u(&r, "lost"), 0);
     assert!(u(&r, "swaps") >= 3, "{r}");
-    assert!(u(&r, "fds_end") <= u(&r, "fds_warm"), "{r}");
+    // (one sample can catch the reload thread reading a version: the settled count is the
+    // lowest of the last three)
+    assert!(u(&r, "fds_settled") <= u(&r, "fds_warm"), "{r}");
 }
 
 fn write(dir: &std::path::Path, version: u64) -> std::path::PathBuf {
@@ -169,7 +171,7 @@ fn the_server_reads_only_files_it_can_trust() {
     // made private, version 2 is served at the next scan
     std::fs::set_permissions(&v2, std::fs::Permissions::from_mode(0o644))
         .unwrap_or_else(|e| panic!("{e}"));
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + HANG;
     while serving(&mut c).0 != 2 && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }

@@ -11,7 +11,7 @@ use srpo_client::{PolicyClient, WaitMode};
 use srpo_model_format::schema::keys;
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 use srpo_tests::procs::{IoxEnv, Proc, cargo_bin, start_server};
-use srpo_tests::{Rng, explode, random_policy, raw_safetensors};
+use srpo_tests::{HANG, Rng, explode, random_policy, raw_safetensors};
 
 const DIMS: [usize; 4] = [11, 32, 32, 3];
 
@@ -33,9 +33,9 @@ fn bytes(m: &ModelFile) -> Vec<u8> {
     m.to_bytes().unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// Polls the server until it serves `version` (or the deadline passes).
+/// Polls the server until it serves `version` (false if it never does).
 fn wait_serving(c: &mut PolicyClient, version: u64) -> bool {
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + HANG;
     while Instant::now() < deadline {
         if c.status().is_ok_and(|s| s.model_version == version) {
             return true;
@@ -171,7 +171,7 @@ fn a_hundred_versions_swap_in_under_load_and_bad_files_never_serve() {
     }
     std::fs::write(&done, b"").unwrap_or_else(|e| panic!("{e}"));
     for (i, p) in clients.into_iter().enumerate() {
-        let (ok, out) = p.finish(Duration::from_secs(60));
+        let (ok, out) = p.finish(HANG);
         let err =
             std::fs::read_to_string(logs.path().join(format!("client{i}.log"))).unwrap_or_default();
         assert!(ok, "client {i}: {out}\n{err}");

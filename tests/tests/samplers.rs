@@ -1,11 +1,11 @@
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use srpo_client::{ClientError, PolicyClient, Status, WaitMode};
 use srpo_diffusion::{LearnedSampler, SamplerConfig, SamplerKind};
 use srpo_model_format::{ModelFile, default_file_name};
 use srpo_tests::procs::{IoxEnv, start_server_with};
-use srpo_tests::{Rng, random_policy, tiny_full_model};
+use srpo_tests::{HANG, Rng, random_policy, tiny_full_model};
 
 fn write(dir: &Path, m: &ModelFile) {
     m.write_atomic(dir.join(default_file_name(m.info.model_version)))
@@ -118,7 +118,7 @@ fn a_sampler_server_refuses_files_it_cannot_sample_and_swaps_in_full_ones() {
     );
     // a complete version 3 is swapped in while requests keep coming
     write(models.path(), &tiny_full_model(3, 9));
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + HANG;
     let mut seen = 1;
     while seen != 3 && Instant::now() < deadline {
         let a = client.act(&obs).unwrap_or_else(|e| panic!("{e}"));

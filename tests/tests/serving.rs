@@ -9,8 +9,8 @@ use srpo_client::{ClientError, PolicyClient, Status, WaitMode};
 use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_state_dict};
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 use srpo_policy::Policy;
-use srpo_tests::hopper_dir;
 use srpo_tests::procs::{IoxEnv, Proc, start_server};
+use srpo_tests::{HANG, hopper_dir};
 
 /// A model directory holding the hopper fixture as version `version`; returns (dir, file).
 fn model_dir(version: u64) -> (tempfile::TempDir, PathBuf) {
@@ -65,7 +65,7 @@ fn run_clients(env: &IoxEnv, service: &str, model: &Path, specs: &[(u64, &str)],
         })
         .collect();
     for (i, p) in procs.into_iter().enumerate() {
-        let (ok, out) = p.finish(Duration::from_secs(120));
+        let (ok, out) = p.finish(HANG);
         let err = std::fs::read_to_string(log.join(format!("client{i}.log"))).unwrap_or_default();
         assert!(ok, "client {i}: {out} {err}");
         assert!(
@@ -222,15 +222,15 @@ fn a_killed_client_does_not_disturb_the_others_and_is_cleaned_up() {
         &log.path().join("survivor.log"),
     );
     // let both get going, then kill one mid-stream
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + HANG;
     while observer.status().map(|s| s.requests).unwrap_or(0) < 500 && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(10));
     }
     doomed.kill9();
-    let (ok, out) = survivor.finish(Duration::from_secs(60));
+    let (ok, out) = survivor.finish(HANG);
     assert!(ok && out.contains("\"wrong\": 0"), "{out}");
     // only the observer is left once the server's periodic cleanup has run
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + HANG;
     let mut clients = u64::MAX;
     while Instant::now() < deadline {
         clients = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
@@ -255,7 +255,7 @@ fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
         &log.path().join("server1.log"),
     );
     let mut cmd = check_client(&env, "t/ks", &file, 20_000, 11, "block");
-    cmd.args(["--retry", "--budget-s", "60"]);
+    cmd.arg("--retry");
     let client = Proc::spawn("retrying client", cmd, &log.path().join("client.log"));
     std::thread::sleep(Duration::from_millis(300));
     server.kill9();
@@ -267,7 +267,7 @@ fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
         "block",
         &log.path().join("server2.log"),
     );
-    let (ok, out) = client.finish(Duration::from_secs(90));
+    let (ok, out) = client.finish(2 * HANG);
     let err = std::fs::read_to_string(log.path().join("client.log")).unwrap_or_default();
     assert!(ok, "{out} {err}");
     let v: serde_json::Value =
@@ -290,10 +290,7 @@ fn sigterm_stops_the_server_cleanly() {
         "spin",
         &log.path().join("server.log"),
     );
-    assert!(
-        server.terminate(Duration::from_secs(10)),
-        "server did not exit 0 on SIGTERM"
-    );
+    assert!(server.terminate(HANG), "server did not exit 0 on SIGTERM");
     let text = std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
     assert!(text.contains("stopped"), "{text}");
 }

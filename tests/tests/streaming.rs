@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use srpo_client::{
@@ -13,7 +14,7 @@ use srpo_client::{
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 use srpo_policy::Policy;
 use srpo_tests::procs::{IoxEnv, start_server_with};
-use srpo_tests::{Rng, random_policy};
+use srpo_tests::{HANG, Rng, random_policy};
 
 const DIMS: [usize; 4] = [11, 64, 64, 3];
 
@@ -35,9 +36,10 @@ fn policies(dir: &Path) -> BTreeMap<u64, Policy> {
         .collect()
 }
 
+/// Client options whose waits (backpressure, answers) only give up on a hang.
 fn opts(env: &IoxEnv, wait: WaitMode) -> ClientOptions {
     ClientOptions {
-        timeout: Duration::from_secs(2),
+        timeout: HANG,
         ..env.client_options(wait)
     }
 }
@@ -79,6 +81,10 @@ fn rig(tag: &str, service: &str, wait: &str, version: u64) -> Rig {
 fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right() {
     const SOURCES: u64 = 3;
     const N: usize = 10_000;
+    // observations a source may have in flight: the three windows together stay inside the
+    // subscriber's buffer (1024 actions), which a slow subscriber overflows by design (losing
+    // the oldest, counted as gaps); this test is about delivery, not about a slow reader
+    const WINDOW: u64 = 256;
     let r = rig("stream", "st", "block", 1);
     let (env, models) = (&r.env, &r.models);
     let obs: Arc<Vec<Vec<Vec<f32>>>> = Arc::new(
@@ -89,18 +95,27 @@ fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right(
             })
             .collect(),
     );
-    let mut sub = ActionSubscriber::connect("st/actions", &opts(env, WaitMode::Spin))
+    // blocking, not spinning: on two cores a spinning collector takes the CPU the server needs
+    let mut sub = ActionSubscriber::connect("st/actions", &opts(env, WaitMode::Block))
         .unwrap_or_else(|e| panic!("{e}"));
+    let received: Arc<Vec<AtomicU64>> = Arc::new((0..SOURCES).map(|_| AtomicU64::new(0)).collect());
     // a dropped publisher's unread samples are gone (iceoryx2 semantics, STREAMING.md): each
     // thread holds its publisher until every action has been collected
     let collected = Arc::new(std::sync::Barrier::new(SOURCES as usize + 1));
     let publishers: Vec<_> = (1..=SOURCES)
         .map(|s| {
             let (obs, o) = (obs.clone(), opts(env, WaitMode::Block));
-            let collected = collected.clone();
+            let (collected, received) = (collected.clone(), received.clone());
             std::thread::spawn(move || {
                 let published = ObservationPublisher::connect("st/obs", s, &o).and_then(|mut p| {
-                    for x in &obs[(s - 1) as usize] {
+                    let answered = &received[(s - 1) as usize];
+                    for (sent, x) in (0u64..).zip(&obs[(s - 1) as usize]) {
+                        let deadline = Instant::now() + HANG;
+                        while sent >= answered.load(Ordering::Acquire) + WINDOW
+                            && Instant::now() < deadline
+                        {
+                            std::thread::sleep(Duration::from_micros(200));
+                        }
                         p.publish(x)?;
                     }
                     Ok(p)
@@ -115,17 +130,18 @@ fn three_sources_times_ten_thousand_observations_arrive_once_in_order_and_right(
         .collect();
     // collect first (fast), check after; a new version lands half way
     let mut got: Vec<StreamAction> = Vec::with_capacity(SOURCES as usize * N);
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let deadline = Instant::now() + HANG;
     while got.len() < SOURCES as usize * N && Instant::now() < deadline {
-        match sub.try_receive() {
-            Ok(Some(a)) if !a.replay => {
+        match sub.receive() {
+            Ok(a) if !a.replay => {
+                received[(a.source_id - 1) as usize].store(a.seq, Ordering::Release);
                 got.push(a);
                 if got.len() == SOURCES as usize * N / 2 {
                     write(models.path(), 2);
                 }
             }
-            Ok(_) => std::hint::spin_loop(),
-            Err(e) => panic!("{e}"),
+            Ok(_) => {}
+            Err(e) => panic!("after {} actions: {e}", got.len()),
         }
     }
     collected.wait();

@@ -12,8 +12,8 @@ use srpo_model_format::ModelFile;
 use srpo_model_format::import::read_state_dict;
 use srpo_nn::rng::Rng;
 use srpo_policy::Policy;
-use srpo_tests::hopper_dir;
 use srpo_tests::procs::{IoxEnv, Proc, cargo_bin, start_server};
+use srpo_tests::{HANG, hopper_dir};
 use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Array, write_npz};
 use srpo_train::envs::pendulum;
@@ -293,7 +293,7 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
     let mut p = Proc::spawn("srpo-train", cmd, &log);
     // interrupt once the policy stage has written its first version
     let first = split.join("model-v00000001.safetensors");
-    let deadline = Instant::now() + Duration::from_secs(300);
+    let deadline = Instant::now() + HANG;
     while !first.exists() {
         assert!(Instant::now() < deadline, "no version appeared");
         assert!(
@@ -501,7 +501,7 @@ fn a_trainer_killed_inside_a_write_leaves_only_complete_versions_and_holds_its_s
     cmd.args(args).arg("--out").arg(&out);
     let mut p = Proc::spawn("srpo-train", cmd, &dir.path().join("train.log"));
     let first = out.join("model-v00000001.safetensors");
-    let deadline = Instant::now() + Duration::from_secs(300);
+    let deadline = Instant::now() + HANG;
     while !first.exists() {
         assert!(Instant::now() < deadline, "no first version");
         std::thread::sleep(Duration::from_millis(20));
@@ -515,7 +515,7 @@ fn a_trainer_killed_inside_a_write_leaves_only_complete_versions_and_holds_its_s
         })
     };
     let mut rng = Rng::new(7);
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let deadline = Instant::now() + HANG;
     let mut tries = 0;
     loop {
         p.signal("-STOP");
@@ -616,7 +616,7 @@ fn a_running_server_swaps_in_each_version_the_trainer_writes() {
     .arg(&out);
     let trainer = Proc::spawn("srpo-train", cmd, &dir.path().join("train.log"));
     let first = out.join("model-v00000001.safetensors");
-    let deadline = Instant::now() + Duration::from_secs(300);
+    let deadline = Instant::now() + HANG;
     while !first.exists() {
         assert!(Instant::now() < deadline, "no first version");
         std::thread::sleep(Duration::from_millis(20));
@@ -664,7 +664,7 @@ fn a_running_server_swaps_in_each_version_the_trainer_writes() {
                 .is_ok_and(|e| e.file_name().to_string_lossy().starts_with("model-v"))
         })
         .count() as u64;
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + HANG;
     while client.status().map(|s| s.model_version).unwrap_or(0) != versions {
         assert!(
             Instant::now() < deadline,

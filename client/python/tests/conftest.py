@@ -16,6 +16,9 @@ import srpo_client
 
 REPO = pathlib.Path(__file__).resolve().parents[3]
 BIN = pathlib.Path(os.environ.get("SRPO_BIN_DIR", REPO / "target" / "debug"))
+# seconds a test waits for what must happen (a server up, a child finished) before calling it a
+# hang: the waits return as soon as it happens, so a loaded machine passes, only later
+HANG = 300
 
 
 def binary(name: str) -> pathlib.Path:
@@ -43,7 +46,7 @@ class Server:
             raise
 
     def _wait_until_up(self, log):
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + HANG
         while True:
             if self.proc.poll() is not None:
                 pytest.fail(f"srpo-server exited ({self.proc.returncode}):\n{pathlib.Path(log).read_text()}")

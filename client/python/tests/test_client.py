@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import srpo_client
-from conftest import model_file
+from conftest import HANG, model_file
 from srpo_client.reference import ReferencePolicy
 
 
@@ -74,7 +74,7 @@ def test_srpo_ping_reports_percentiles(server):
     s = server()
     run = subprocess.run([sys.executable, "-m", "srpo_client.ping", "--service", s.service, "-n", "500",
                           "--json", "--domain", s.domain, "--iox-root", s.root],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=HANG)
     assert run.returncode == 0, run.stderr
     r = json.loads(run.stdout)
     assert r["n"] == 500 and 0 < r["p50_us"] <= r["p99_us"] <= r["p999_us"]

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO, binary
+from conftest import HANG, REPO, binary
 from srpo_client.reference import ReferenceCritic
 
 FIXTURES = REPO / "testdata" / "srpo-hopper"
@@ -84,7 +84,7 @@ def test_the_gradient_checks_combined_gradient_matches_finite_differences(hopper
 def test_critic_action_ranking_reports_on_a_model_file(hopper):
     model, data = hopper
     run = subprocess.run([sys.executable, str(SCRIPTS / "critic_action_ranking.py"), str(data), str(model),
-                          "--states", "100"], capture_output=True, text=True, timeout=120)
+                          "--states", "100"], capture_output=True, text=True, timeout=HANG)
     assert run.returncode == 0, run.stderr
     p = float(run.stdout.split("P(data beats uniform)")[1].split()[0])
     assert 0.0 <= p <= 1.0 and str(model) in run.stdout
@@ -94,7 +94,7 @@ def test_critic_action_ranking_reports_on_a_model_file(hopper):
 def test_critic_gradient_check_runs_in_the_simulator(hopper):
     run = subprocess.run([sys.executable, str(SCRIPTS / "critic_gradient_check.py"), str(hopper[0]),
                           "--env", "Hopper-v5", "--states", "4", "--horizon", "5"],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=HANG)
     assert run.returncode == 0, run.stderr
     assert "4 states, horizon 5, reward factor 1.0, 2 heads, mean" in run.stdout
     rows = [line for line in run.stdout.splitlines() if "along dQ/da" in line]

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from conftest import Server, binary
+from conftest import HANG, Server, binary
 
 # scripts/test.sh sets SRPO_REQUIRE_GYM=1 (it installs gymnasium): there a missing gymnasium fails
 needs_gym = pytest.mark.skipif(
@@ -36,7 +36,7 @@ def test_srpo_eval_on_pendulum_reports_return_versions_and_latency(pendulum_mode
         run = subprocess.run([sys.executable, "-m", "srpo_client.eval", "--service", s.service,
                               "--env", "Pendulum-v1", "--episodes", "2", "--json", "--wait", wait,
                               "--domain", domain, "--iox-root", str(root)],
-                             capture_output=True, text=True, timeout=300)
+                             capture_output=True, text=True, timeout=HANG)
         assert run.returncode == 0, run.stderr
         report = json.loads(run.stdout)
         assert set(report) >= {"return_mean", "return_std", "normalized_score", "model_versions", "latency_us"}
@@ -52,7 +52,7 @@ def test_srpo_eval_explains_a_missing_server(iox):
     domain, root = iox
     run = subprocess.run([sys.executable, "-m", "srpo_client.eval", "--service", "pytest/none",
                           "--env", "Pendulum-v1", "--episodes", "1", "--domain", domain, "--iox-root", str(root)],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=HANG)
     assert run.returncode == 1
     assert "error:" in run.stderr
 

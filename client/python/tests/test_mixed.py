@@ -4,7 +4,7 @@ answer checked against the model."""
 import subprocess
 import sys
 
-from conftest import binary, model_file
+from conftest import HANG, binary, model_file
 
 PY_CONTROLLER = r"""
 import sys, numpy as np, srpo_client
@@ -13,7 +13,7 @@ service, domain, root, model, seed = sys.argv[1:6]
 ref = ReferencePolicy(model)
 rng = np.random.default_rng(int(seed))
 wrong = 0
-with srpo_client.PolicyClient(service, domain=domain, iox_root=root, wait="block", timeout=5.0) as c:
+with srpo_client.PolicyClient(service, domain=domain, iox_root=root, wait="block", timeout=60.0) as c:
     for _ in range(3000):
         obs = rng.normal(size=c.obs_dim).astype(np.float32)
         a, v = c.act(obs)
@@ -33,7 +33,7 @@ def test_python_and_rust_controllers_share_one_server(server, hopper_models):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     outputs = []
     for p in py + [rust]:
-        out, err = p.communicate(timeout=120)
+        out, err = p.communicate(timeout=HANG)
         assert p.returncode == 0, f"{p.args[:3]}: {out} {err}"
         outputs.append(out)
     assert [o.strip() for o in outputs[:2]] == ["0", "0"], outputs

@@ -1,7 +1,6 @@
 //! The example controller against a real server, as its README shows.
 
 use std::process::Command;
-use std::time::Duration;
 
 use srpo_tests::procs::{IoxEnv, Proc, start_server};
 
@@ -22,7 +21,7 @@ fn controller_runs_its_loop_against_a_real_server() {
     cmd.args(["--service", "ctl", "--rate-hz", "500", "--ticks", "500"])
         .args(env.args());
     let p = Proc::spawn("controller", cmd, &logs.path().join("controller.log"));
-    let (ok, out) = p.finish(Duration::from_secs(60));
+    let (ok, out) = p.finish(srpo_tests::HANG);
     let err = std::fs::read_to_string(logs.path().join("controller.log")).unwrap_or_default();
     assert!(ok, "{out}\n{err}");
     // every tick got an answer or a typed failure (a late tick's deadline may expire: this

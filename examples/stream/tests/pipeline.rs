@@ -1,8 +1,9 @@
 //! estimator → server → driver with real processes, as the README shows.
 
 use std::process::Command;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
+use srpo_tests::HANG;
 use srpo_tests::procs::{IoxEnv, Proc, start_server_with};
 
 #[test]
@@ -24,12 +25,19 @@ fn two_estimators_and_a_driver_through_a_streaming_server() {
         .args(["--topic", "pipe/actions", "--sources", "2", "--n", "2000"])
         .args(env.args());
     let driver = Proc::spawn("driver", driver, &logs.path().join("driver.log"));
-    // the driver subscribes before the estimators publish
-    std::thread::sleep(Duration::from_millis(300));
+    // the driver subscribes before the estimators publish (it says so on stderr)
+    let driver_log = logs.path().join("driver.log");
+    let deadline = Instant::now() + HANG;
+    while !std::fs::read_to_string(&driver_log).is_ok_and(|l| l.contains("subscribed to")) {
+        assert!(Instant::now() < deadline, "the driver never subscribed");
+        std::thread::sleep(Duration::from_millis(10));
+    }
     let estimators: Vec<Proc> = (1..=2)
         .map(|source| {
             let mut cmd = Command::new(env!("CARGO_BIN_EXE_srpo-estimator"));
-            cmd.args(["--topic", "pipe/obs", "--n", "2000", "--rate-hz", "0"])
+            // a sensor's rate, not a flood: a driver stalled for a whole buffer (1024
+            // actions) loses the oldest by design, which is not what this test is about
+            cmd.args(["--topic", "pipe/obs", "--n", "2000", "--rate-hz", "4000"])
                 .args(["--source", &source.to_string()])
                 .args(env.args());
             Proc::spawn(
@@ -40,11 +48,11 @@ fn two_estimators_and_a_driver_through_a_streaming_server() {
         })
         .collect();
     for e in estimators {
-        let (ok, out) = e.finish(Duration::from_secs(60));
+        let (ok, out) = e.finish(HANG);
         assert!(ok, "estimator: {out}");
     }
-    let (ok, out) = driver.finish(Duration::from_secs(60));
-    let err = std::fs::read_to_string(logs.path().join("driver.log")).unwrap_or_default();
+    let (ok, out) = driver.finish(HANG);
+    let err = std::fs::read_to_string(&driver_log).unwrap_or_default();
     assert!(ok, "{out}\n{err}");
     let v: serde_json::Value =
         serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));

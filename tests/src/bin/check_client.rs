@@ -46,7 +46,7 @@ fn parse() -> Result<Args, String> {
         retry: false,
         domain: None,
         root: None,
-        budget: Duration::from_secs(60),
+        budget: srpo_tests::HANG,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -122,7 +122,13 @@ fn main() -> std::process::ExitCode {
     };
     let opts = ClientOptions {
         wait: a.wait,
-        timeout: Duration::from_millis(500),
+        // a retrying client treats a timeout as an outage and asks again, so it should notice
+        // a dead server soon; for any other, a timeout is a failure: only a hang may cause it
+        timeout: if a.retry {
+            Duration::from_millis(500)
+        } else {
+            Duration::from_secs(30)
+        },
         connect_timeout: Duration::from_secs(10),
         domain: a.domain.clone(),
         iox_root: a.root.clone().map(Into::into),
@@ -152,7 +158,14 @@ fn main() -> std::process::ExitCode {
             Some(f) => std::path::Path::new(f).exists(),
             None => i >= a.n,
         };
-        if done || start.elapsed() > a.budget {
+        if done {
+            break;
+        }
+        if start.elapsed() > a.budget {
+            eprintln!(
+                "check_client: the {:?} budget ran out after {ok} answers",
+                a.budget
+            );
             break;
         }
         i += 1;

@@ -51,6 +51,8 @@ fn main() -> Result<()> {
     };
     let mut sub = ActionSubscriber::connect(&args.topic, &opts)
         .with_context(|| format!("connecting to {}", args.topic))?;
+    // a supervisor (or a test) starts the estimators once the driver listens
+    eprintln!("srpo-driver: subscribed to {}", args.topic);
     let mut per_source: BTreeMap<u64, (u64, u64)> = BTreeMap::new(); // (count, last seq)
     let (mut out_of_order, mut errors) = (0u64, 0u64);
     let mut latency = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;

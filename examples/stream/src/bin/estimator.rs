@@ -66,8 +66,9 @@ fn main() -> Result<()> {
         }
     }
     // the server reads the last observations out of this process's shared memory, and a
-    // publisher's unread samples go with it: stay a moment before exiting
-    std::thread::sleep(Duration::from_millis(200));
+    // publisher's unread samples go with it: stay a moment before exiting (the server reads
+    // within microseconds; the margin is for a loaded machine)
+    std::thread::sleep(Duration::from_millis(500));
     println!(
         "{}",
         serde_json::json!({"source": args.source, "published": args.n})

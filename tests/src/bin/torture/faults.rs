@@ -181,7 +181,7 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
     }
     let mut prober = rig.observer_with_timeout(Duration::from_millis(5))?;
     let alive = 4; // two good clients, the observer and the prober
-    let cleaned = time_until(Duration::from_secs(20), || {
+    let cleaned = time_until(srpo_tests::HANG, || {
         observer.status().is_ok_and(|s| s.clients == alive)
     });
     r.clients_alive = alive;
@@ -198,7 +198,7 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
         server.kill9();
         let spawned = Instant::now();
         server = rig.spawn_server(&format!("server-{}.log", i + 1));
-        let up = time_until(Duration::from_secs(20), || prober.status().is_ok());
+        let up = time_until(srpo_tests::HANG, || prober.status().is_ok());
         let ms = up.map_or(f64::INFINITY, |_| spawned.elapsed().as_secs_f64() * 1e3);
         r.recovery_ms.push(ms);
         r.shm_files_after_restart.push(shm_files(&rig.env.domain));
@@ -238,7 +238,7 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
     let newest = newest_version(rig);
     r.trainer_versions = newest.as_ref().map_or(0, |(v, _)| v.saturating_sub(before));
     r.newest_served_after_trainer_kills = newest.as_ref().is_some_and(|(v, _)| {
-        time_until(Duration::from_secs(10), || {
+        time_until(srpo_tests::HANG, || {
             status_version(&mut observer) == Some(*v)
         })
         .is_some()
@@ -260,7 +260,7 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
         let written = Instant::now();
         keep.write_atomic(rig.models.join(default_file_name(v + 1)))
             .map_err(|e| e.to_string())?;
-        let served = time_until(Duration::from_secs(10), || {
+        let served = time_until(srpo_tests::HANG, || {
             status_version(&mut observer) == Some(v + 1)
         });
         r.restore_to_serving_ms

@@ -152,7 +152,7 @@ impl Rig {
         clients
             .into_iter()
             .map(|p| {
-                let (exit_ok, out) = p.finish(Duration::from_secs(120));
+                let (exit_ok, out) = p.finish(srpo_tests::HANG);
                 let mut g: Good = serde_json::from_str(out.trim()).unwrap_or_default();
                 g.exit_ok = exit_ok;
                 g

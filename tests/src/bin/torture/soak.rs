@@ -47,6 +47,9 @@ pub struct SoakReport {
     pub fds_warm: usize,
     /// See `fds_warm`.
     pub fds_end: usize,
+    /// The settled count at the end: the lowest of the last three samples (the one `pass`
+    /// compares with `fds_warm`).
+    pub fds_settled: usize,
     /// One (seconds, RSS KiB, fds) sample per second.
     pub samples: Vec<(f64, u64, usize)>,
     /// Requests that got no right answer (errors or wrong): must be 0.
@@ -152,6 +155,7 @@ pub fn run(
         rss_kib_max: samples.iter().map(|s| s.1).max().unwrap_or(0),
         fds_warm: warm.2,
         fds_end: end.2,
+        fds_settled: settled_fds,
         samples,
         lost,
         good,
