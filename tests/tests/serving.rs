@@ -274,8 +274,10 @@ fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
         serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
     assert_eq!(v["ok"], 20_000, "{out}");
     assert_eq!(v["wrong"], 0, "{out}");
-    // the outage was seen (timeouts or server-gone errors, each retried), not slept through
-    assert!(v["errors"].as_u64().unwrap_or(0) >= 1, "{out}");
+    // the outage was seen (timeouts or server-gone errors, each retried), not slept through,
+    // and no error ended the run
+    assert!(v["retried"].as_u64().unwrap_or(0) >= 1, "{out}");
+    assert_eq!(v["errors"], 0, "{out}");
 }
 
 #[test]

@@ -4,9 +4,10 @@
 //! `--monotonic`, versions must never go backwards. Runs `--n` requests, or until
 //! `--until-file` exists. With `--retry`, timeouts and a gone server are retried (the request
 //! is sent again until answered): an outage is the time from the first failed attempt to the
-//! next answer. Prints one JSON line `{"ok", "wrong", "errors", "versions", "p50_us",
-//! "p99_us", "p999_us", "max_us", "outages", "max_outage_ms"}` (latency of answered attempts);
-//! exits 0 iff every request was answered and none was wrong.
+//! next answer. Prints one JSON line `{"ok", "wrong", "errors", "retried", "versions",
+//! "p50_us", "p99_us", "p999_us", "max_us", "outages", "max_outage_ms"}` (latency of answered
+//! attempts; `errors`: failures that ended the run, `retried`: failed attempts sent again);
+//! exits 0 iff every request was answered, none was wrong and none failed for good.
 #![forbid(unsafe_code)]
 
 use std::collections::BTreeSet;
@@ -142,7 +143,7 @@ fn main() -> std::process::ExitCode {
         }
     };
     let mut rng = Rng(a.seed);
-    let (mut ok, mut wrong, mut errors) = (0u64, 0u64, 0u64);
+    let (mut ok, mut wrong, mut errors, mut retried) = (0u64, 0u64, 0u64, 0u64);
     let mut versions = BTreeSet::new();
     let (obs_dim, act_dim) = (client.obs_dim(), client.act_dim());
     let mut want = vec![0.0f32; act_dim];
@@ -203,12 +204,13 @@ fn main() -> std::process::ExitCode {
                     break;
                 }
                 Err(e @ (ClientError::Timeout(_) | ClientError::ServerGone(_))) if a.retry => {
-                    errors += 1;
                     failed_since.get_or_insert(t0);
                     if start.elapsed() > a.budget {
                         eprintln!("check_client: giving up: {e}");
+                        errors += 1;
                         break 'requests;
                     }
+                    retried += 1;
                     std::thread::sleep(Duration::from_millis(5));
                 }
                 Err(e) => {
@@ -221,7 +223,7 @@ fn main() -> std::process::ExitCode {
     }
     let us = |q: f64| latency.value_at_quantile(q) as f64 / 1e3;
     println!(
-        "{{\"ok\": {ok}, \"wrong\": {wrong}, \"errors\": {errors}, \"versions\": {:?}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}, \"outages\": {outages}, \"max_outage_ms\": {:.1}}}",
+        "{{\"ok\": {ok}, \"wrong\": {wrong}, \"errors\": {errors}, \"retried\": {retried}, \"versions\": {:?}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}, \"outages\": {outages}, \"max_outage_ms\": {:.1}}}",
         versions.into_iter().collect::<Vec<_>>(),
         us(0.5),
         us(0.99),
@@ -230,9 +232,7 @@ fn main() -> std::process::ExitCode {
         max_outage.as_secs_f64() * 1e3,
     );
     let expected = if a.until_file.is_some() { i } else { a.n };
-    if ok == expected && ok > 0 && wrong == 0 && errors == 0
-        || (a.retry && ok == expected && wrong == 0)
-    {
+    if ok == expected && ok > 0 && wrong == 0 && errors == 0 {
         std::process::ExitCode::SUCCESS
     } else {
         std::process::ExitCode::FAILURE

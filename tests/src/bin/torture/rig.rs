@@ -38,8 +38,11 @@ pub struct Good {
     pub ok: u64,
     /// Answers that were not: must be 0.
     pub wrong: u64,
-    /// Failed attempts (retried when the client retries).
+    /// Failures that ended the client's run: must be 0.
     pub errors: u64,
+    /// Failed attempts sent again (a retrying client, through an outage).
+    #[serde(default)]
+    pub retried: u64,
     /// Median latency of answered attempts, µs.
     pub p50_us: f64,
     /// 99th percentile, µs.
