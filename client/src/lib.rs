@@ -19,6 +19,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -144,6 +145,69 @@ type SidePort<Req, Resp> = Client<ipc::Service, Req, (), Resp, ()>;
 type StatusPort = SidePort<StatusRequest, ServerStatus>;
 type ControlPort = SidePort<ControlRequest, ControlResponse>;
 type BatchPort = Client<ipc::Service, [f32], BatchHeader, [f32], BatchResponseHeader>;
+/// The port of one request kind, opened on first use: `(connection, node, names, obs_dim)`.
+type PortOpener<H, P, RH> =
+    for<'a> fn(
+        &'a mut Connection,
+        &Node<ipc::Service>,
+        &ServiceNames,
+        usize,
+    ) -> Result<&'a Client<ipc::Service, [f32], H, P, RH>, ClientError>;
+
+/// What an answer of any kind says about itself.
+struct Reply {
+    seq: u64,
+    status: Status,
+    model_version: u64,
+    compute_ns: u64,
+}
+
+fn policy_port<'a>(
+    c: &'a mut Connection,
+    _: &Node<ipc::Service>,
+    _: &ServiceNames,
+    _: usize,
+) -> Result<&'a PolicyPort, ClientError> {
+    Ok(&c.port)
+}
+
+/// The batch service's port, opened the first time a batch is sent.
+fn batch_port<'a>(
+    c: &'a mut Connection,
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+    obs_dim: usize,
+) -> Result<&'a BatchPort, ClientError> {
+    if c.batch.is_none() {
+        let name: ServiceName = names
+            .batch
+            .as_str()
+            .try_into()
+            .map_err(ipc("service name"))?;
+        let port = node
+            .service_builder(&name)
+            .request_response::<[f32], [f32]>()
+            .request_user_header::<BatchHeader>()
+            .response_user_header::<BatchResponseHeader>()
+            .open()
+            .map_err(ipc("opening the batch service"))?
+            .client_builder()
+            .initial_max_slice_len(MAX_BATCH * obs_dim)
+            .create()
+            .map_err(ipc("creating the batch port"))?;
+        c.batch = Some(port);
+    }
+    c.batch
+        .as_ref()
+        .ok_or_else(|| ClientError::Ipc("no batch port".into()))
+}
+
+/// Copies as many leading values of an answer as `out` holds (a longer answer than asked for
+/// is cut, never a panic).
+fn copy_prefix(values: &[f32], out: &mut [f32]) {
+    let n = values.len().min(out.len());
+    out[..n].copy_from_slice(&values[..n]);
+}
 type PolicyService = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
     [f32],
@@ -491,65 +555,27 @@ impl PolicyClient {
                 found: action.len(),
             });
         }
-        self.seq += 1;
-        let seq = self.seq;
-        let timeout = self.opts.timeout;
-        let now = Instant::now();
-        let back_to_back = self
-            .last_request
-            .is_some_and(|t| now.duration_since(t) < self.opts.block_spin * 4);
-        self.last_request = Some(now);
-        let block_spin = if back_to_back {
-            self.opts.block_spin
-        } else {
-            Duration::ZERO
-        };
-        let conn = self.connection()?;
-        let mut req = conn
-            .port
-            .loan_slice_uninit(obs.len())
-            .map_err(ipc("loaning a request"))?;
-        *req.user_header_mut() = RequestHeader {
+        let header = |seq| RequestHeader {
             protocol,
             flags: 0,
             seq,
             deadline_unix_ns,
         };
-        let pending = req
-            .write_from_slice(obs)
-            .send()
-            .map_err(ipc("sending the request"))?;
-        if pending.number_of_server_connections() == 0 {
-            drop(pending);
-            return Err(self.check_server());
-        }
-        conn.wake_server()?;
-        let answer = conn.await_answer(timeout, block_spin, || {
-            pending
-                .receive()
-                .map(|r| r.map(|r| *r.payload()))
-                .map_err(|e| ClientError::Ipc(format!("receiving: {e:?}")))
-        })?;
-        drop(pending);
-        let Some(response) = answer else {
-            return Err(self.check_server());
-        };
-        if response.seq != seq {
-            return Err(ClientError::Ipc(format!(
-                "answer for request {} arrived for request {seq}",
-                response.seq
-            )));
-        }
-        let status = Status::from_u32(response.status);
-        if status != Status::Ok {
-            return Err(ClientError::Rejected(status));
-        }
-        let values = response.action();
-        action[..values.len()].copy_from_slice(values);
-        Ok(Answer {
-            model_version: response.model_version,
-            seq,
-            server_ns: response.compute_ns,
+        self.round_trip(policy_port, obs, header, |pending, seq| {
+            let Some(r) = pending.receive().map_err(ipc("receiving"))? else {
+                return Ok(None);
+            };
+            let response = r.payload();
+            let status = Status::from_u32(response.status);
+            if response.seq == seq && status == Status::Ok {
+                copy_prefix(response.action(), action);
+            }
+            Ok(Some(Reply {
+                seq: response.seq,
+                status,
+                model_version: response.model_version,
+                compute_ns: response.compute_ns,
+            }))
         })
     }
 
@@ -574,86 +600,100 @@ impl PolicyClient {
                 found: actions.len(),
             });
         }
-        self.seq += 1;
-        let (seq, timeout, block_spin) = (self.seq, self.opts.timeout, self.opts.block_spin);
-        let node = &self.node;
-        let batch_name = self.names.batch.clone();
-        let conn = self
-            .conn
-            .as_mut()
-            .ok_or_else(|| ClientError::ServerGone(batch_name.clone()))?;
-        if conn.batch.is_none() {
-            let name: ServiceName = batch_name
-                .as_str()
-                .try_into()
-                .map_err(ipc("service name"))?;
-            let port = node
-                .service_builder(&name)
-                .request_response::<[f32], [f32]>()
-                .request_user_header::<BatchHeader>()
-                .response_user_header::<BatchResponseHeader>()
-                .open()
-                .map_err(ipc("opening the batch service"))?
-                .client_builder()
-                .initial_max_slice_len(MAX_BATCH * o)
-                .create()
-                .map_err(ipc("creating the batch port"))?;
-            conn.batch = Some(port);
-        }
-        let port = conn
-            .batch
-            .as_ref()
-            .ok_or_else(|| ClientError::Ipc("no batch port".into()))?;
-        let mut req = port
-            .loan_slice_uninit(obs.len())
-            .map_err(ipc("loaning a batched request"))?;
-        *req.user_header_mut() = BatchHeader {
+        let header = |seq| BatchHeader {
             protocol: PROTOCOL_VERSION,
             count: count as u32,
             seq,
             deadline_unix_ns: 0,
         };
+        self.round_trip(batch_port, obs, header, |pending, seq| {
+            let Some(r) = pending.receive().map_err(ipc("receiving"))? else {
+                return Ok(None);
+            };
+            let h = *r.user_header();
+            let status = Status::from_u32(h.status);
+            if h.seq == seq && status == Status::Ok {
+                copy_prefix(r.payload(), actions);
+            }
+            Ok(Some(Reply {
+                seq: h.seq,
+                status,
+                model_version: h.model_version,
+                compute_ns: h.compute_ns,
+            }))
+        })
+    }
+
+    /// The round trip every request kind (single, batch) goes through: the next sequence
+    /// number, the block mode's polling window (only while requests come back to back), send,
+    /// wake a blocking server, await the answer as the wait mode says. No answer is a timeout
+    /// or a gone server, an answer to another request an error, a rejection its status.
+    /// `receive` polls for the answer (iceoryx2 receives sized and slice payloads with
+    /// different methods) and copies out its values when they are this request's and good.
+    fn round_trip<H, P, RH>(
+        &mut self,
+        port: PortOpener<H, P, RH>,
+        obs: &[f32],
+        header: impl FnOnce(u64) -> H,
+        mut receive: impl FnMut(
+            &PendingResponse<ipc::Service, [f32], H, P, RH>,
+            u64,
+        ) -> Result<Option<Reply>, ClientError>,
+    ) -> Result<Answer, ClientError>
+    where
+        H: std::fmt::Debug + Default + ZeroCopySend,
+        P: std::fmt::Debug + IceoryxSend + ?Sized,
+        RH: std::fmt::Debug + ZeroCopySend,
+    {
+        self.seq += 1;
+        let seq = self.seq;
+        let now = Instant::now();
+        let back_to_back = self
+            .last_request
+            .is_some_and(|t| now.duration_since(t) < self.opts.block_spin * 4);
+        self.last_request = Some(now);
+        let block_spin = if back_to_back {
+            self.opts.block_spin
+        } else {
+            Duration::ZERO
+        };
+        let (timeout, obs_dim) = (self.opts.timeout, self.obs_dim);
+        let names = &self.names;
+        let conn = self
+            .conn
+            .as_mut()
+            .ok_or_else(|| ClientError::ServerGone(names.policy.clone()))?;
+        let mut req = port(conn, &self.node, names, obs_dim)?
+            .loan_slice_uninit(obs.len())
+            .map_err(ipc("loaning a request"))?;
+        *req.user_header_mut() = header(seq);
         let pending = req
             .write_from_slice(obs)
             .send()
-            .map_err(ipc("sending the batched request"))?;
+            .map_err(ipc("sending the request"))?;
         if pending.number_of_server_connections() == 0 {
             drop(pending);
             return Err(self.check_server());
         }
         conn.wake_server()?;
-        let mut status = Status::Unknown;
-        let answer = conn.await_answer(timeout, block_spin, || {
-            let Some(r) = pending
-                .receive()
-                .map_err(|e| ClientError::Ipc(format!("receiving: {e:?}")))?
-            else {
-                return Ok(None);
-            };
-            let h = *r.user_header();
-            status = Status::from_u32(h.status);
-            let values: &[f32] = r.payload();
-            let n = values.len().min(actions.len());
-            actions[..n].copy_from_slice(&values[..n]);
-            Ok(Some(h))
-        })?;
+        let reply = conn.await_answer(timeout, block_spin, || receive(&pending, seq))?;
         drop(pending);
-        let Some(h) = answer else {
+        let Some(reply) = reply else {
             return Err(self.check_server());
         };
-        if h.seq != seq {
+        if reply.seq != seq {
             return Err(ClientError::Ipc(format!(
-                "answer for batch {} arrived for batch {seq}",
-                h.seq
+                "answer for request {} arrived for request {seq}",
+                reply.seq
             )));
         }
-        if status != Status::Ok {
-            return Err(ClientError::Rejected(status));
+        if reply.status != Status::Ok {
+            return Err(ClientError::Rejected(reply.status));
         }
         Ok(Answer {
-            model_version: h.model_version,
+            model_version: reply.model_version,
             seq,
-            server_ns: h.compute_ns,
+            server_ns: reply.compute_ns,
         })
     }
 
