@@ -44,6 +44,15 @@ const TICK: Duration = Duration::from_millis(10);
 /// Requests closer than this many polling windows count as back to back (block mode).
 const BACK_TO_BACK_FACTOR: u32 = 4;
 
+/// A computed answer: its status, how many values of `State::actions` it is, the version that
+/// computed it, when its request arrived.
+struct Computed {
+    status: Status,
+    len: usize,
+    version: u64,
+    t0: Instant,
+}
+
 struct State {
     registry: Arc<Registry>,
     /// Version of the last answer, to notice the first answer of a new model.
@@ -56,8 +65,8 @@ struct State {
     policy_service: PolicyService,
     server: PolicyServer,
     batch_server: BatchServer,
-    /// The batched answer's buffer, `MAX_BATCH × act_dim`.
-    batch_actions: Vec<f32>,
+    /// The answer's values, for every request kind: `MAX_BATCH × act_dim`.
+    actions: Vec<f32>,
     stream: Option<crate::stream::Stream>,
     status_server: StatusServer,
     wake_clients: Notifier<ipc::Service>,
@@ -76,60 +85,35 @@ impl State {
         let Some(active) = received(self.server.receive(), "a request") else {
             return false;
         };
-        let t0 = Instant::now();
-        self.arrived(t0);
-        let header = *active.user_header();
-        let obs: &[f32] = active.payload();
-        let served = self.registry.current();
+        let h = *active.user_header();
+        let request = Request {
+            protocol: h.protocol,
+            count: 1,
+            deadline_unix_ns: h.deadline_unix_ns,
+            seq: h.seq,
+        };
+        let c = self.compute(&request, active.payload());
         let mut response = PolicyResponse {
-            seq: header.seq,
-            model_version: served.version,
+            seq: h.seq,
+            model_version: c.version,
+            status: c.status as u32,
+            act_len: c.len as u32,
             ..PolicyResponse::default()
         };
-        let request = Request {
-            protocol: header.protocol,
-            count: 1,
-            deadline_unix_ns: header.deadline_unix_ns,
-            seq: header.seq,
-        };
-        let action = &mut response.action[..self.act_dim];
-        let (status, len) = answer(&served.actor, &request, obs, action);
-        response.act_len = len as u32;
-        if status != Status::Ok {
-            tracing::debug!(
-                seq = header.seq,
-                status = status.name(),
-                protocol = header.protocol,
-                obs_len = obs.len(),
-                "rejected request"
-            );
-        }
-        response.status = status as u32;
-        response.compute_ns = t0.elapsed().as_nanos() as u64;
-        if served.version != self.answered_version {
-            if self.answered_version != 0 {
-                self.registry.record_first_answer(&served);
-            }
-            self.answered_version = served.version;
-        }
+        response.action[..c.len].copy_from_slice(&self.actions[..c.len]);
+        response.compute_ns = c.t0.elapsed().as_nanos() as u64;
         // a failed send means the client died mid-request: its answer has nowhere to go
         match active.loan_uninit() {
             Ok(r) => {
                 if let Err(e) = r.write_payload(response).send() {
-                    tracing::debug!(error = ?e, seq = header.seq, "response not delivered");
+                    tracing::debug!(error = ?e, seq = h.seq, "response not delivered");
                 }
             }
-            Err(e) => tracing::debug!(error = ?e, seq = header.seq, "no response slot"),
+            Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no response slot"),
         }
-        self.stats.record(status, t0.elapsed().as_nanos() as u64);
+        self.stats
+            .record(c.status, c.t0.elapsed().as_nanos() as u64);
         true
-    }
-
-    /// Notes a request's arrival: the gap to the previous one decides whether block mode
-    /// keeps polling after an answer.
-    fn arrived(&mut self, t: Instant) {
-        self.request_gap = t.duration_since(self.last_request);
-        self.last_request = t;
     }
 
     /// Answers one batched request if one is waiting; returns whether it did.
@@ -137,27 +121,23 @@ impl State {
         let Some(active) = received(self.batch_server.receive(), "a batched request") else {
             return false;
         };
-        let t0 = Instant::now();
-        self.arrived(t0);
         let h = *active.user_header();
-        let obs: &[f32] = active.payload();
-        let served = self.registry.current();
         let request = Request {
             protocol: h.protocol,
             count: h.count as usize,
             deadline_unix_ns: h.deadline_unix_ns,
             seq: h.seq,
         };
-        let (status, len) = answer(&served.actor, &request, obs, &mut self.batch_actions);
-        match active.loan_slice_uninit(len) {
+        let c = self.compute(&request, active.payload());
+        match active.loan_slice_uninit(c.len) {
             Ok(r) => {
-                let mut r = r.write_from_slice(&self.batch_actions[..len]);
+                let mut r = r.write_from_slice(&self.actions[..c.len]);
                 *r.user_header_mut() = BatchResponseHeader {
                     seq: h.seq,
-                    model_version: served.version,
-                    compute_ns: t0.elapsed().as_nanos() as u64,
-                    status: status as u32,
-                    count: (len / self.act_dim.max(1)) as u32,
+                    model_version: c.version,
+                    compute_ns: c.t0.elapsed().as_nanos() as u64,
+                    status: c.status as u32,
+                    count: (c.len / self.act_dim.max(1)) as u32,
                 };
                 if let Err(e) = r.send() {
                     tracing::debug!(error = ?e, seq = h.seq, "batched response not delivered");
@@ -165,8 +145,47 @@ impl State {
             }
             Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no batched response slot"),
         }
-        self.stats.record(status, t0.elapsed().as_nanos() as u64);
+        self.stats
+            .record(c.status, c.t0.elapsed().as_nanos() as u64);
         true
+    }
+
+    /// What every request kind's step shares before it answers its own way: the arrival (for
+    /// block mode's polling window), the checks and the actor into `self.actions`, a
+    /// rejection logged, the first answer of a new version noted.
+    fn compute(&mut self, request: &Request, obs: &[f32]) -> Computed {
+        let t0 = Instant::now();
+        self.arrived(t0);
+        let served = self.registry.current();
+        let (status, len) = answer(&served.actor, request, obs, &mut self.actions);
+        if status != Status::Ok {
+            tracing::debug!(
+                seq = request.seq,
+                status = status.name(),
+                protocol = request.protocol,
+                obs_len = obs.len(),
+                "rejected request"
+            );
+        }
+        if served.version != self.answered_version {
+            if self.answered_version != 0 {
+                self.registry.record_first_answer(&served);
+            }
+            self.answered_version = served.version;
+        }
+        Computed {
+            status,
+            len,
+            version: served.version,
+            t0,
+        }
+    }
+
+    /// Notes a request's arrival: the gap to the previous one decides whether block mode
+    /// keeps polling after an answer.
+    fn arrived(&mut self, t: Instant) {
+        self.request_gap = t.duration_since(self.last_request);
+        self.last_request = t;
     }
 
     /// Drains the policy, batch and stream queues; wakes blocking clients after each answer.
@@ -457,7 +476,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         policy_service,
         server,
         batch_server,
-        batch_actions: vec![0.0; MAX_BATCH * act_dim],
+        actions: vec![0.0; MAX_BATCH * act_dim],
         stream,
         status_server,
         wake_clients,
