@@ -221,7 +221,7 @@ fn run(cli: Cli) -> Result<()> {
                 "model_version": s.model_version,
                 "obs_dim": s.obs_dim,
                 "act_dim": s.act_dim,
-                "wait": if s.wait_mode == 0 { "spin" } else { "block" },
+                "wait": WaitMode::from_u32(s.wait_mode).map_or("unknown", WaitMode::name),
                 "uptime_s": s.uptime_ns as f64 / 1e9,
                 "clients": s.clients,
                 "requests": s.requests,

@@ -30,7 +30,9 @@ use srpo_wire::{
     BatchHeader, BatchResponseHeader, ControlRequest, MAX_ACT, PROTOCOL_VERSION, PolicyResponse,
     RequestHeader, ServiceNames, StatusRequest, attr, iceoryx_config,
 };
-pub use srpo_wire::{ControlOp, ControlResponse, ServerStatus, Status, VersionState, WaitMode};
+pub use srpo_wire::{
+    ControlOp, ControlResponse, ControlStatus, ServerStatus, Status, VersionState, WaitMode,
+};
 pub use srpo_wire::{MAX_BATCH, ObservationHeader};
 
 pub mod stream;
@@ -717,15 +719,18 @@ impl PolicyClient {
         };
         let name = self.names.control.clone();
         let resp = self.call(&name, |c| &mut c.control, req)?;
-        match resp.status {
-            0 => Ok(resp),
-            2 => Err(ClientError::Control(format!(
+        match ControlStatus::from_u32(resp.status) {
+            Some(ControlStatus::Ok) => Ok(resp),
+            Some(ControlStatus::UnknownVersion) => Err(ClientError::Control(format!(
                 "version {version} is not a valid model in the server's directory"
             ))),
-            3 => Err(ClientError::Control(
+            Some(ControlStatus::NothingToRollBack) => Err(ClientError::Control(
                 "no earlier version to roll back to".into(),
             )),
-            other => Err(ClientError::Control(format!("refused (status {other})"))),
+            Some(ControlStatus::BadRequest) | None => Err(ClientError::Control(format!(
+                "refused (status {})",
+                resp.status
+            ))),
         }
     }
 

@@ -10,10 +10,10 @@ use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use srpo_wire::{
-    BatchHeader, BatchResponseHeader, ControlOp, ControlRequest, ControlResponse, MAX_ACT,
-    MAX_BATCH, MAX_LISTED_VERSIONS, MAX_OBS, PROTOCOL_VERSION, PolicyResponse, RequestHeader,
-    ServerStatus, ServiceNames, Status, StatusRequest, VersionEntry, WaitMode, iceoryx_config,
-    policy_attributes,
+    BatchHeader, BatchResponseHeader, ControlOp, ControlRequest, ControlResponse, ControlStatus,
+    MAX_ACT, MAX_BATCH, MAX_LISTED_VERSIONS, MAX_OBS, PROTOCOL_VERSION, PolicyResponse,
+    RequestHeader, ServerStatus, ServiceNames, Status, StatusRequest, VersionEntry, WaitMode,
+    iceoryx_config, policy_attributes,
 };
 
 use crate::answer::{Request, answer, received};
@@ -228,10 +228,7 @@ impl State {
             };
             let status = ServerStatus {
                 protocol: PROTOCOL_VERSION,
-                wait_mode: match self.wait {
-                    WaitMode::Spin => 0,
-                    WaitMode::Block => 1,
-                },
+                wait_mode: self.wait as u32,
                 model_version: self.registry.current().version,
                 obs_dim: self.obs_dim as u32,
                 act_dim: self.act_dim as u32,
@@ -265,33 +262,33 @@ impl State {
             };
             let req = *active.payload();
             let status = match (req.protocol, ControlOp::from_u32(req.op)) {
-                (PROTOCOL_VERSION, Some(ControlOp::List)) => 0,
+                (PROTOCOL_VERSION, Some(ControlOp::List)) => ControlStatus::Ok,
                 (PROTOCOL_VERSION, Some(ControlOp::Pin)) => match self.registry.pin(req.version) {
-                    Ok(()) => 0,
+                    Ok(()) => ControlStatus::Ok,
                     Err(e) => {
                         tracing::warn!(error = %e, "pin refused");
-                        2
+                        ControlStatus::UnknownVersion
                     }
                 },
                 (PROTOCOL_VERSION, Some(ControlOp::Unpin)) => {
                     self.registry.unpin();
-                    0
+                    ControlStatus::Ok
                 }
                 (PROTOCOL_VERSION, Some(ControlOp::Rollback)) => match self.registry.rollback() {
                     Ok(v) => {
                         tracing::info!(model_version = v, "rolled back");
-                        0
+                        ControlStatus::Ok
                     }
                     Err(e) => {
                         tracing::warn!(error = %e, "rollback refused");
-                        3
+                        ControlStatus::NothingToRollBack
                     }
                 },
-                _ => 1,
+                _ => ControlStatus::BadRequest,
             };
             let rows = self.registry.versions(MAX_LISTED_VERSIONS);
             let mut resp = ControlResponse {
-                status,
+                status: status as u32,
                 count: rows.len() as u32,
                 serving: self.registry.current().version,
                 pinned: self.registry.pinned().unwrap_or(0),

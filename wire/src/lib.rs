@@ -177,7 +177,7 @@ pub struct StatusRequest {
 pub struct ServerStatus {
     /// The server's [`PROTOCOL_VERSION`].
     pub protocol: u32,
-    /// 0 spin, 1 block.
+    /// A [`WaitMode`].
     pub wait_mode: u32,
     /// Version of the model being served.
     pub model_version: u64,
@@ -301,13 +301,39 @@ pub struct VersionEntry {
     pub flags: u32,
 }
 
+/// The outcome of an operator command ([`ControlResponse::status`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ControlStatus {
+    /// Done.
+    Ok = 0,
+    /// An unknown op, or another protocol version.
+    BadRequest = 1,
+    /// The version to pin is not known or not a valid model.
+    UnknownVersion = 2,
+    /// No earlier version to roll back to.
+    NothingToRollBack = 3,
+}
+
+impl ControlStatus {
+    /// Decodes a wire value (`None`: a status this side does not know).
+    pub fn from_u32(v: u32) -> Option<ControlStatus> {
+        match v {
+            0 => Some(ControlStatus::Ok),
+            1 => Some(ControlStatus::BadRequest),
+            2 => Some(ControlStatus::UnknownVersion),
+            3 => Some(ControlStatus::NothingToRollBack),
+            _ => None,
+        }
+    }
+}
+
 /// The answer of the control service: the outcome and the version table.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[type_name("srpo.ControlResponse.v1")]
 #[repr(C)]
 pub struct ControlResponse {
-    /// 0 ok, 1 unknown op or protocol, 2 version not known or not valid, 3 nothing to roll
-    /// back to.
+    /// A [`ControlStatus`].
     pub status: u32,
     /// Entries of `versions` in use.
     pub count: u32,
@@ -323,16 +349,26 @@ pub struct ControlResponse {
     pub versions: [VersionEntry; MAX_LISTED_VERSIONS],
 }
 
-/// How a process waits for the other side.
+/// How a process waits for the other side (on the wire, in [`ServerStatus::wait_mode`], as
+/// its `u32` value).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
 pub enum WaitMode {
     /// Busy-poll: lowest latency, burns a core.
-    Spin,
+    Spin = 0,
     /// Block on iceoryx2 events: no CPU while idle.
-    Block,
+    Block = 1,
 }
 
 impl WaitMode {
+    /// Decodes a wire value (`None`: a mode this side does not know).
+    pub fn from_u32(v: u32) -> Option<WaitMode> {
+        match v {
+            0 => Some(WaitMode::Spin),
+            1 => Some(WaitMode::Block),
+            _ => None,
+        }
+    }
     /// Parses `spin` or `block`.
     pub fn from_name(s: &str) -> Option<WaitMode> {
         match s {
@@ -464,6 +500,34 @@ mod tests {
     use std::mem::{align_of, offset_of, size_of};
 
     use super::*;
+
+    /// Every wire enum decodes what it encodes, and nothing else.
+    #[test]
+    fn enums_round_trip_through_their_wire_values() {
+        for c in [
+            ControlStatus::Ok,
+            ControlStatus::BadRequest,
+            ControlStatus::UnknownVersion,
+            ControlStatus::NothingToRollBack,
+        ] {
+            assert_eq!(ControlStatus::from_u32(c as u32), Some(c));
+        }
+        for w in [WaitMode::Spin, WaitMode::Block] {
+            assert_eq!(WaitMode::from_u32(w as u32), Some(w));
+            assert_eq!(WaitMode::from_name(w.name()), Some(w));
+        }
+        for op in [
+            ControlOp::List,
+            ControlOp::Pin,
+            ControlOp::Unpin,
+            ControlOp::Rollback,
+        ] {
+            assert_eq!(ControlOp::from_u32(op as u32), Some(op));
+        }
+        assert_eq!(ControlStatus::from_u32(4), None);
+        assert_eq!(WaitMode::from_u32(2), None);
+        assert_eq!(ControlOp::from_u32(4), None);
+    }
 
     /// The Python ctypes mirror depends on these exact layouts.
     #[test]
