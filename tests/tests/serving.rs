@@ -270,6 +270,7 @@ fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
     let (ok, out) = client.finish(2 * HANG);
     let err = std::fs::read_to_string(log.path().join("client.log")).unwrap_or_default();
     assert!(ok, "{out} {err}");
+    eprintln!("the retrying client across the replacement: {}", out.trim());
     let v: serde_json::Value =
         serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
     assert_eq!(v["ok"], 20_000, "{out}");
