@@ -120,8 +120,51 @@ enum Outcome {
 #[derive(Debug)]
 struct Rejection {
     version: Option<u64>,
-    kind: &'static str,
+    kind: RejectKind,
     reason: String,
+}
+
+/// The category a rejected file is counted under.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum RejectKind {
+    /// Not allowed to be read (owner, mode, a link out of the directory) or not opened.
+    Access,
+    /// Cut short: the header or the data ends early.
+    Truncated,
+    /// The data does not match its checksum.
+    Checksum,
+    /// A NaN or infinite weight.
+    NonFinite,
+    /// Missing, unexpected or misshapen tensors.
+    Tensors,
+    /// Missing or invalid metadata, another format or format version.
+    Metadata,
+    /// Valid, but without what the `--policy` needs (a sampler's behaviour model and critic).
+    Components,
+    /// Valid, but of other dims than the service's.
+    Dims,
+    /// Could not be read.
+    Io,
+    /// Any other validation failure.
+    Other,
+}
+
+impl RejectKind {
+    /// The name in logs and counters.
+    pub fn name(self) -> &'static str {
+        match self {
+            RejectKind::Access => "access",
+            RejectKind::Truncated => "truncated",
+            RejectKind::Checksum => "checksum",
+            RejectKind::NonFinite => "non_finite",
+            RejectKind::Tensors => "tensors",
+            RejectKind::Metadata => "metadata",
+            RejectKind::Components => "components",
+            RejectKind::Dims => "dims",
+            RejectKind::Io => "io",
+            RejectKind::Other => "other",
+        }
+    }
 }
 
 fn dims_of(m: &ModelFile) -> (usize, usize) {
@@ -139,7 +182,7 @@ fn read_servable(
     match actor.unservable(&m) {
         Some(why) => Err(Rejection {
             version: Some(m.info.model_version),
-            kind: "components",
+            kind: RejectKind::Components,
             reason: why.to_string(),
         }),
         None => Ok(m),
@@ -150,7 +193,7 @@ fn read_servable(
 fn read_checked(path: &Path, access: &Access) -> Result<ModelFile, Rejection> {
     let file = access.open(path).map_err(|e| Rejection {
         version: None,
-        kind: "access",
+        kind: RejectKind::Access,
         reason: e.to_string(),
     })?;
     ModelFile::read_open_file(file, path, &srpo_model_format::Limits::default())
@@ -160,7 +203,7 @@ fn read_checked(path: &Path, access: &Access) -> Result<ModelFile, Rejection> {
 fn dims_rejection(version: u64, (s, a): (usize, usize), (so, ao): (usize, usize)) -> Rejection {
     Rejection {
         version: Some(version),
-        kind: "dims",
+        kind: RejectKind::Dims,
         reason: format!("dims obs {s} / act {a} do not match the service's obs {so} / act {ao}"),
     }
 }
@@ -200,7 +243,7 @@ pub struct Registry {
     act_dim: usize,
     swaps: AtomicU64,
     rejected: AtomicU64,
-    rejected_by_reason: Mutex<BTreeMap<&'static str, u64>>,
+    rejected_by_reason: Mutex<BTreeMap<RejectKind, u64>>,
     last_swap_ns: AtomicU64,
 }
 
@@ -313,9 +356,8 @@ impl Registry {
     pub fn rejected(&self) -> u64 {
         self.rejected.load(Ordering::Relaxed)
     }
-    /// Rejected files by reason category (truncated, checksum, non_finite, tensors, metadata,
-    /// dims, io, other).
-    pub fn rejected_by_reason(&self) -> BTreeMap<&'static str, u64> {
+    /// Rejected files by [`RejectKind`].
+    pub fn rejected_by_reason(&self) -> BTreeMap<RejectKind, u64> {
         self.rejected_by_reason
             .lock()
             .unwrap_or_else(|e| e.into_inner())
@@ -595,18 +637,18 @@ fn highest_valid(control: &Control) -> Option<u64> {
         .max()
 }
 
-/// A short category for the rejected-files counters.
-fn category(e: &FormatError) -> &'static str {
+/// The rejected-files counter a validation failure goes under.
+fn category(e: &FormatError) -> RejectKind {
     use srpo_model_format::ParseError as P;
     match e.parse_error() {
-        None => "io",
+        None => RejectKind::Io,
         Some(P::DataTruncated { .. } | P::HeaderTruncated { .. } | P::TooShort { .. }) => {
-            "truncated"
+            RejectKind::Truncated
         }
-        Some(P::ChecksumMismatch { .. }) => "checksum",
-        Some(P::NonFinite { .. }) => "non_finite",
+        Some(P::ChecksumMismatch { .. }) => RejectKind::Checksum,
+        Some(P::NonFinite { .. }) => RejectKind::NonFinite,
         Some(P::ShapeMismatch { .. } | P::MissingTensor { .. } | P::UnexpectedTensor { .. }) => {
-            "tensors"
+            RejectKind::Tensors
         }
         Some(
             P::NoMetadata
@@ -614,8 +656,8 @@ fn category(e: &FormatError) -> &'static str {
             | P::InvalidValue { .. }
             | P::WrongFormat { .. }
             | P::UnsupportedFormatVersion { .. },
-        ) => "metadata",
-        Some(_) => "other",
+        ) => RejectKind::Metadata,
+        Some(_) => RejectKind::Other,
     }
 }
 
@@ -631,5 +673,74 @@ fn reason_of(e: &FormatError) -> String {
     match e {
         FormatError::Invalid { error, .. } => error.to_string(),
         other => other.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use srpo_model_format::{Activation, Limits, Linear, ModelInfo, PolicyWeights};
+
+    use super::*;
+
+    fn model(version: u64, dims: &[usize], bias: f32) -> ModelFile {
+        let layers = dims
+            .windows(2)
+            .map(|d| Linear {
+                out_dim: d[1],
+                in_dim: d[0],
+                weight: vec![0.1; d[0] * d[1]],
+                bias: vec![bias; d[1]],
+            })
+            .collect();
+        let policy = PolicyWeights::new(
+            layers,
+            Activation::Relu,
+            Activation::Tanh,
+            None,
+            &Limits::default(),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let info = ModelInfo {
+            model_version: version,
+            ..ModelInfo::default()
+        };
+        ModelFile::new(info, policy)
+    }
+
+    fn bytes(m: &ModelFile) -> Vec<u8> {
+        m.to_bytes().unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// Each rejected file is counted under the kind of its fault, at start-up and on rescans.
+    #[test]
+    fn rejected_files_are_counted_by_kind() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let d = dir.path();
+        let write = |name: &str, b: &[u8]| {
+            std::fs::write(d.join(name), b).unwrap_or_else(|e| panic!("{e}"));
+        };
+        write("v1.safetensors", &bytes(&model(1, &[3, 4, 2], 0.1)));
+        let v2 = bytes(&model(2, &[3, 4, 2], 0.1));
+        write("v2.safetensors", &v2[..v2.len() - 5]);
+        // (written around the checked writer, which would refuse it)
+        write("v3.safetensors", &bytes(&model(3, &[3, 4, 2], f32::NAN)));
+        let access = Access::new(d, false).unwrap_or_else(|e| panic!("{e}"));
+        let registry =
+            Registry::open(d, access, ActorConfig::default()).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(registry.current().version, 1);
+        write("v4.safetensors", &bytes(&model(4, &[5, 4, 2], 0.1)));
+        registry.rescan();
+        assert_eq!(registry.current().version, 1);
+        let counted = registry.rejected_by_reason();
+        assert_eq!(
+            counted,
+            BTreeMap::from([
+                (RejectKind::Truncated, 1),
+                (RejectKind::NonFinite, 1),
+                (RejectKind::Dims, 1),
+            ]),
+            "{counted:?}"
+        );
+        assert_eq!(registry.rejected(), 3);
     }
 }

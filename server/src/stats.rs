@@ -1,5 +1,6 @@
 //! Counters and the service-time histogram, reported in the log and over the status service.
 
+use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
@@ -96,7 +97,11 @@ impl Stats {
             model_version,
             clients,
             swaps = reload.swaps(),
-            rejected_files = ?reload.rejected_by_reason(),
+            rejected_files = ?reload
+                .rejected_by_reason()
+                .into_iter()
+                .map(|(kind, n)| (kind.name(), n))
+                .collect::<BTreeMap<_, _>>(),
             last_swap_ms = reload.last_swap_ns() as f64 / 1e6,
             "stats"
         );
