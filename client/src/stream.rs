@@ -191,7 +191,8 @@ impl ObservationPublisher {
     /// Publishes one observation, or a batch of up to [`MAX_BATCH`] (`obs` row-major
     /// `[count, obs_dim]`), stamped now; returns its sequence number. If the server's buffer
     /// is full it retries (yielding, then sleeping up to 1 ms between tries) until the timeout
-    /// ([`ClientError::Timeout`]): an observation is never dropped silently. [`ClientError::ServerGone`] if no server subscribes.
+    /// ([`ClientError::Timeout`]): an observation is never dropped silently.
+    /// [`ClientError::ServerGone`] if no server subscribes.
     pub fn publish(&mut self, obs: &[f32]) -> Result<u64, ClientError> {
         self.publish_at(obs, unix_now_ns())
     }
