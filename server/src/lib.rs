@@ -9,13 +9,15 @@
 //! version of the model directory, with the operator's pin; [`reload`] is the watcher thread
 //! that rescans the directory on inotify events and on a polling interval; `serve` runs the
 //! request loop in spin or block mode and the status and control services; [`stats`] keeps
-//! the counters and the service-time histogram.
+//! the counters and the service-time histogram; [`metrics`] serves them to Prometheus.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
 pub mod access;
 pub mod actor;
 mod answer;
+pub mod config_file;
+pub mod metrics;
 pub mod registry;
 pub mod reload;
 mod serve;
@@ -67,6 +69,8 @@ pub struct Config {
     pub allow_foreign_files: bool,
     /// Also serve the streaming topics (request-response is always served).
     pub stream: Option<StreamConfig>,
+    /// Serve Prometheus metrics on this address (`None`: no endpoint).
+    pub metrics_addr: Option<std::net::SocketAddr>,
 }
 
 impl Config {
@@ -87,6 +91,7 @@ impl Config {
             actor: ActorConfig::default(),
             allow_foreign_files: false,
             stream: None,
+            metrics_addr: None,
         }
     }
 }

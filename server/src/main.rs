@@ -1,12 +1,15 @@
 //! `srpo-server`: thin binary over [`srpo_server::run`].
 #![forbid(unsafe_code)]
 
+use std::ffi::OsString;
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches, Parser};
 use srpo_policy::Kernel;
+use srpo_server::config_file::args_from_file;
 use srpo_server::{ActorConfig, Config, PolicyKind, StreamConfig, WaitMode};
 
 /// Serve an SRPO policy to controller processes over iceoryx2 shared memory.
@@ -31,12 +34,30 @@ use srpo_server::{ActorConfig, Config, PolicyKind, StreamConfig, WaitMode};
 /// four of softmax(100·Q) averaged), dql (DDPM T=5 with the posterior variance, N=50, one
 /// draw from softmax(Q)). Samplers need files with a behaviour model and critic (srpo-train
 /// writes them); other files are rejected.
-#[derive(Debug, Parser)]
+///
+/// --config FILE reads every setting from a TOML file, one key per long flag
+/// (`block-spin-us = 50`); a flag or its environment variable overrides the file. Unknown keys
+/// and bad values are errors naming the file and the key, and the server does not start.
+/// --check prints the effective settings (a valid config file) and exits. --metrics-addr
+/// serves Prometheus metrics over HTTP (GET /metrics), off by default.
+#[derive(Debug, Parser, serde::Serialize)]
 #[command(name = "srpo-server", version, about, long_about)]
+#[serde(rename_all = "kebab-case")]
 struct Args {
-    /// Directory of model files (`srpo-model import` or `srpo-train` write them).
-    #[arg(long, env = "SRPO_MODELS")]
-    models: PathBuf,
+    /// TOML file of settings, one key per long flag (`max-clients = 8`); flags and
+    /// environment variables override it. Example: packaging/srpo-server.toml.
+    #[arg(long, value_name = "FILE")]
+    #[serde(skip)]
+    config: Option<PathBuf>,
+    /// Check the settings (flags over --config over defaults) and the model directory, print
+    /// the effective settings as a config file, and exit.
+    #[arg(long)]
+    #[serde(skip)]
+    check: bool,
+    /// Directory of model files (`srpo-model import` or `srpo-train` write them). Required,
+    /// here or in --config.
+    #[arg(long, env = "SRPO_MODELS", value_name = "DIR")]
+    models: Option<PathBuf>,
     /// iceoryx2 service name that clients connect to.
     #[arg(long, env = "SRPO_SERVICE", default_value = "srpo/policy")]
     service: String,
@@ -114,10 +135,56 @@ struct Args {
     /// iceoryx2 root directory for its files (default: iceoryx2's own).
     #[arg(long, env = "SRPO_IOX_ROOT")]
     iox_root: Option<PathBuf>,
+    /// Serve Prometheus metrics (GET /metrics) on this address, e.g. 127.0.0.1:9464 (port 0:
+    /// any free port, logged). Off by default; keep it on loopback unless a scraper on
+    /// another host needs it.
+    #[arg(long, value_name = "ADDR")]
+    metrics_addr: Option<SocketAddr>,
+}
+
+/// Long flags a config file may not set.
+const NOT_IN_FILES: [&str; 2] = ["config", "check"];
+
+/// The command line over the config file over the defaults. Bad flags exit like clap does;
+/// a bad file is an error naming the file and the key.
+fn settings() -> Result<Args, String> {
+    let cmd = Args::command();
+    let argv: Vec<OsString> = std::env::args_os().collect();
+    let cli = cmd.clone().get_matches_from(&argv);
+    let matches = match cli.get_one::<PathBuf>("config") {
+        None => cli,
+        Some(path) => {
+            let file =
+                args_from_file(&cmd, &cli, path, &NOT_IN_FILES).map_err(|e| e.to_string())?;
+            let merged = argv
+                .iter()
+                .take(1)
+                .cloned()
+                .chain(file)
+                .chain(argv.iter().skip(1).cloned());
+            cmd.get_matches_from(merged)
+        }
+    };
+    Args::from_arg_matches(&matches).map_err(|e| e.to_string())
 }
 
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args = match settings() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let Some(models) = args.models.clone() else {
+        eprintln!(
+            "error: no model directory: give --models DIR, SRPO_MODELS, or `models` in the --config file"
+        );
+        return ExitCode::from(2);
+    };
+    if args.check {
+        return check(&args, &models);
+    }
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
@@ -153,6 +220,7 @@ fn main() -> ExitCode {
         allow_foreign_files: args.allow_foreign_files,
         domain: args.domain,
         iox_root: args.iox_root,
+        metrics_addr: args.metrics_addr,
         actor: ActorConfig {
             kind: PolicyKind::from_name(&args.policy).unwrap_or(PolicyKind::Srpo),
             kernel: Kernel::from_name(&args.kernel),
@@ -161,13 +229,44 @@ fn main() -> ExitCode {
             threads: args.sampler_threads as usize,
             seed: args.seed,
         },
-        ..Config::new(args.models, args.service)
+        ..Config::new(models, args.service)
     };
     match srpo_server::run(&config) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e}");
             eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// `--check`: the model directory is there, and the effective settings, as a config file.
+fn check(args: &Args, models: &std::path::Path) -> ExitCode {
+    match std::fs::metadata(models) {
+        Ok(m) if m.is_dir() => {}
+        Ok(_) => {
+            eprintln!("error: models {}: not a directory", models.display());
+            return ExitCode::FAILURE;
+        }
+        Err(e) => {
+            eprintln!("error: models {}: {e}", models.display());
+            return ExitCode::FAILURE;
+        }
+    }
+    match toml::to_string(args) {
+        Ok(text) => {
+            let from = args
+                .config
+                .as_ref()
+                .map_or("the command line over the defaults".into(), |p| {
+                    format!("the command line over {} over the defaults", p.display())
+                });
+            println!("# srpo-server: effective settings ({from})\n{text}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: printing the settings: {e}");
             ExitCode::FAILURE
         }
     }

@@ -150,6 +150,20 @@ pub enum RejectKind {
 }
 
 impl RejectKind {
+    /// Every kind, in counter order.
+    pub const ALL: [RejectKind; 10] = [
+        RejectKind::Access,
+        RejectKind::Truncated,
+        RejectKind::Checksum,
+        RejectKind::NonFinite,
+        RejectKind::Tensors,
+        RejectKind::Metadata,
+        RejectKind::Components,
+        RejectKind::Dims,
+        RejectKind::Io,
+        RejectKind::Other,
+    ];
+
     /// The name in logs and counters.
     pub fn name(self) -> &'static str {
         match self {
@@ -677,7 +691,7 @@ fn reason_of(e: &FormatError) -> String {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use srpo_model_format::{Activation, Limits, Linear, ModelInfo, PolicyWeights};
 
     use super::*;
@@ -709,6 +723,17 @@ mod tests {
 
     fn bytes(m: &ModelFile) -> Vec<u8> {
         m.to_bytes().unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// A registry of `dir` holding one small model, version 1.
+    pub(crate) fn registry_with_one_model(dir: &Path) -> Registry {
+        std::fs::write(
+            dir.join("v1.safetensors"),
+            bytes(&model(1, &[3, 4, 2], 0.1)),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let access = Access::new(dir, false).unwrap_or_else(|e| panic!("{e}"));
+        Registry::open(dir, access, ActorConfig::default()).unwrap_or_else(|e| panic!("{e}"))
     }
 
     /// Each rejected file is counted under the kind of its fault, at start-up and on rescans.

@@ -18,7 +18,7 @@ use srpo_wire::{
 
 use crate::answer::{Request, answer, received};
 use crate::registry::Registry;
-use crate::stats::Stats;
+use crate::stats::{Counters, RequestKind, Stats};
 use crate::{Config, ServeError};
 
 type PolicyServer = Server<ipc::Service, [f32], RequestHeader, PolicyResponse, ()>;
@@ -111,8 +111,12 @@ impl State {
             }
             Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no response slot"),
         }
-        self.stats
-            .record(c.status, c.t0.elapsed().as_nanos() as u64);
+        self.stats.record(
+            RequestKind::Single,
+            c.status,
+            1,
+            c.t0.elapsed().as_nanos() as u64,
+        );
         true
     }
 
@@ -145,8 +149,12 @@ impl State {
             }
             Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no batched response slot"),
         }
-        self.stats
-            .record(c.status, c.t0.elapsed().as_nanos() as u64);
+        self.stats.record(
+            RequestKind::Batch,
+            c.status,
+            request.count,
+            c.t0.elapsed().as_nanos() as u64,
+        );
         true
     }
 
@@ -233,7 +241,7 @@ impl State {
                 obs_dim: self.obs_dim as u32,
                 act_dim: self.act_dim as u32,
                 uptime_ns: self.stats.uptime().as_nanos() as u64,
-                requests: self.stats.requests,
+                requests: self.stats.requests(),
                 errors: self.stats.total_errors(),
                 errors_bad_protocol: self.stats.errors(Status::BadProtocol),
                 errors_wrong_obs_len: self.stats.errors(Status::WrongObsLen),
@@ -329,8 +337,9 @@ impl State {
             }
             self.last_cleanup = Instant::now();
         }
+        let clients = self.policy_service.dynamic_config().number_of_clients();
+        self.stats.counters().set_clients(clients);
         if let Some(every) = self.stats_interval {
-            let clients = self.policy_service.dynamic_config().number_of_clients();
             let version = self.registry.current().version;
             self.stats
                 .maybe_report(every, version, clients, &self.registry);
@@ -365,6 +374,27 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
     );
     let first_version = served.version;
     drop(served);
+    let counters = Arc::new(Counters::new());
+    // bound before any iceoryx2 port: a taken address stops the start, nothing half-open
+    let metrics = config
+        .metrics_addr
+        .map(|addr| {
+            let sources = crate::metrics::Sources {
+                counters: counters.clone(),
+                registry: registry.clone(),
+                info: vec![
+                    ("service", config.service.clone()),
+                    ("policy", config.actor.kind.name().into()),
+                    ("wait", config.wait.name().into()),
+                    ("version", env!("CARGO_PKG_VERSION").into()),
+                ],
+            };
+            crate::metrics::spawn(addr, sources, stop.clone())
+        })
+        .transpose()?;
+    if let Some(m) = &metrics {
+        tracing::info!(url = %format!("http://{}/metrics", m.addr), "metrics endpoint");
+    }
     let iox = iceoryx_config(config.domain.as_deref(), config.iox_root.as_deref())
         .map_err(ServeError::Config)?;
     let node = NodeBuilder::new()
@@ -424,7 +454,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .map_err(ipc("creating the batch server port"))?;
     let stream = match &config.stream {
         Some(sc) => {
-            let s = crate::stream::Stream::open(&node, sc, obs_dim, act_dim)?;
+            let s = crate::stream::Stream::open(&node, sc, obs_dim, act_dim, counters.clone())?;
             tracing::info!(obs_topic = %sc.obs_topic, action_topic = %sc.action_topic, history = sc.history, "streaming");
             Some(s)
         }
@@ -466,7 +496,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         registry,
         answered_version: first_version,
         control_server,
-        stats: Stats::new(),
+        stats: Stats::new(counters),
         obs_dim,
         act_dim,
         wait: config.wait,
@@ -506,9 +536,12 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
     if let Some(w) = watcher {
         let _ = w.join();
     }
+    if let Some(m) = metrics {
+        let _ = m.thread.join();
+    }
     result?;
     tracing::info!(
-        requests = state.stats.requests,
+        requests = state.stats.requests(),
         errors = state.stats.total_errors(),
         "stopped"
     );

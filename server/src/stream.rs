@@ -3,6 +3,7 @@
 //! source (flag `ACTION_REPLAY`), for up to `history` sources.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 use std::time::Instant;
 
 use iceoryx2::port::listener::Listener;
@@ -16,7 +17,7 @@ use srpo_wire::{ACTION_REPLAY, ActionHeader, MAX_BATCH, ObservationHeader, Strea
 use crate::ServeError;
 use crate::answer::{Request, answer, received};
 use crate::registry::Registry;
-use crate::stats::Stats;
+use crate::stats::{Counters, RequestKind, Stats};
 
 /// The stream topics and their sizes.
 #[derive(Debug, Clone)]
@@ -73,6 +74,9 @@ pub(crate) struct Stream {
     listed: Vec<iceoryx2::identifiers::UniqueSubscriberId>,
     act_dim: usize,
     actions: Vec<f32>,
+    /// The observation queue's size: a drain that takes this many samples found it full.
+    obs_buffer: usize,
+    counters: Arc<Counters>,
 }
 
 fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
@@ -86,6 +90,7 @@ impl Stream {
         config: &StreamConfig,
         obs_dim: usize,
         act_dim: usize,
+        counters: Arc<Counters>,
     ) -> Result<Self, ServeError> {
         let names = StreamNames::new(&config.obs_topic, &config.action_topic);
         let name = |s: &str| -> Result<ServiceName, ServeError> {
@@ -156,6 +161,8 @@ impl Stream {
             listed: Vec::new(),
             act_dim,
             actions: vec![0.0; MAX_BATCH * act_dim],
+            obs_buffer: config.obs_buffer,
+            counters,
         })
     }
 
@@ -172,6 +179,10 @@ impl Stream {
         let mut n = 0;
         while self.serve_one(registry, stats) {
             n += 1;
+        }
+        if n >= self.obs_buffer {
+            // the queue was full (or filled while we drained): publishers were held back
+            self.counters.count_stream_full_drain();
         }
         if n > 0 {
             self.notify();
@@ -219,7 +230,12 @@ impl Stream {
             flags: 0,
         };
         self.publish(header, len, t0);
-        stats.record(status, t0.elapsed().as_nanos() as u64);
+        stats.record(
+            RequestKind::Stream,
+            status,
+            request.count,
+            t0.elapsed().as_nanos() as u64,
+        );
         self.remember(header, len);
         true
     }
@@ -229,6 +245,7 @@ impl Stream {
         let sample = match self.publisher.loan_slice_uninit(len) {
             Ok(s) => s,
             Err(e) => {
+                self.counters.count_stream_publish_failure();
                 tracing::warn!(error = ?e, source = header.source_id, "no action sample to publish into");
                 return;
             }
@@ -237,6 +254,7 @@ impl Stream {
         header.server_ns = t0.elapsed().as_nanos() as u64;
         *sample.user_header_mut() = header;
         if let Err(e) = sample.send() {
+            self.counters.count_stream_publish_failure();
             tracing::warn!(error = ?e, source = header.source_id, "publishing an action failed");
         }
     }

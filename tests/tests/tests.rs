@@ -8,6 +8,9 @@ mod corpus;
 mod golden;
 /// `act` allocates nothing in steady state.
 mod no_alloc;
+/// The server as an operator runs it: a config file, the Prometheus endpoint scraped while
+/// clients run, bad config files refused before anything starts.
+mod operations;
 /// `srpo-torture`'s scenarios in short: hostile wire clients, kill -9 faults, a soak; the
 /// server's access rules.
 mod reliability;
