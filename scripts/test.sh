@@ -2,9 +2,20 @@
 # The whole test suite: the Rust workspace, then the Python client (client/python) against
 # real srpo-server processes. Python packages go into a venv (.venv, or $SRPO_VENV): the
 # client itself, the official iceoryx2 wheel (==0.10.0, the Rust crates' version),
-# gymnasium[mujoco] and pytest.
+# gymnasium[mujoco] and pytest. Then the Debian package (scripts/test-package.sh). Debian
+# packages the tests use are installed with apt-get when missing: promtool (prometheus), which
+# checks the metrics exposition, and systemd-analyze (systemd), which checks the unit.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+# need COMMAND PACKAGE: install PACKAGE with apt-get unless COMMAND is on the PATH
+need() {
+    command -v "$1" >/dev/null && return
+    apt-get install -y --no-install-recommends "$2" >/dev/null \
+        || { apt-get update >/dev/null && apt-get install -y --no-install-recommends "$2" >/dev/null; }
+}
+need promtool prometheus
+need systemd-analyze systemd
 
 cargo test --workspace
 
@@ -17,3 +28,6 @@ fi
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
 "$venv/bin/pip" install --quiet ./client/python "gymnasium[mujoco]" pytest
 SRPO_REQUIRE_GYM=1 SRPO_BIN_DIR="$PWD/target/debug" "$venv/bin/python" -m pytest -q client/python/tests
+
+echo "== Debian package"
+bash scripts/test-package.sh

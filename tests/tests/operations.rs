@@ -389,3 +389,46 @@ fn check_prints_the_effective_settings_as_a_config_file_flags_over_the_file() {
     assert_ne!(code, Some(0), "{err}");
     assert!(err.contains("missing"), "{err}");
 }
+
+/// The shipped example config (packaging/srpo-server.toml) names every setting there is, set
+/// or commented out, and nothing else; `--check` accepts it as it ships.
+#[test]
+fn the_example_config_documents_every_flag_and_passes_check() {
+    let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("../packaging/srpo-server.toml");
+    let text = std::fs::read_to_string(&example).unwrap_or_else(|e| panic!("{e}"));
+    let mut keys: Vec<String> = text
+        .lines()
+        .filter_map(|l| {
+            let l = l.trim_start_matches('#').trim_start();
+            let (key, _) = l.split_once(" = ")?;
+            key.chars()
+                .all(|c| c.is_ascii_lowercase() || c == '-')
+                .then(|| key.to_string())
+        })
+        .collect();
+    keys.sort();
+    keys.dedup();
+    let help = Command::new(cargo_bin("srpo-server", "srpo-server"))
+        .arg("--help")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let help = String::from_utf8_lossy(&help.stdout);
+    let mut flags: Vec<String> = help
+        .lines()
+        .filter_map(|l| l.split_whitespace().find(|w| w.starts_with("--")))
+        .map(|w| w.trim_start_matches("--").trim_end_matches(',').to_string())
+        .filter(|f| !["help", "version", "config", "check"].contains(&f.as_str()))
+        .collect();
+    flags.sort();
+    flags.dedup();
+    assert_eq!(keys, flags, "keys of {} against --help", example.display());
+    let models = tmp();
+    let (code, err) = run_server(&[
+        "--config",
+        &example.display().to_string(),
+        "--models",
+        &models.path().display().to_string(),
+        "--check",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+}

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Builds the Debian package srpo-serve_<version>_<arch>.deb with cargo-deb: srpo-server,
+# srpo-client, srpo-model, the systemd unit srpo-server@.service, /etc/srpo-serve/example.toml
+# and the docs (the [package.metadata.deb] section of server/Cargo.toml).
+#   bash scripts/package.sh                          # release build -> target/debian/
+#   bash scripts/package.sh --profile dev --out DIR  # the debug build (what the tests package)
+# Install it with: apt install ./target/debian/srpo-serve_*.deb
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+profile=release
+out=target/debian
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --profile) profile=$2; shift 2 ;;
+        --out) out=$2; shift 2 ;;
+        *) echo "usage: $0 [--profile release|dev] [--out DIR]" >&2; exit 2 ;;
+    esac
+done
+
+# cargo-deb is pinned: its handling of --profile dev (a warning today) may change
+cargo_deb_version=3.8.0
+if ! cargo deb --version 2>/dev/null | grep -q "$cargo_deb_version"; then
+    cargo install cargo-deb --locked --version "$cargo_deb_version" --quiet
+fi
+cargo build --profile "$profile" --quiet -p srpo-server -p srpo-client-cli -p srpo-model-cli --bins
+mkdir -p "$out"
+# --no-build: the three packages' binaries were built above (cargo-deb builds only one package)
+cargo deb -p srpo-server --no-build --profile "$profile" --quiet --output "$out/"
