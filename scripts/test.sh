@@ -17,6 +17,9 @@ need() {
 need promtool prometheus
 need systemd-analyze systemd
 
+# the C and C++ examples the tests run (tests/tests/c_client.rs); installs cmake, g++,
+# pkg-config and valgrind when missing
+bash scripts/build-c-examples.sh
 cargo test --workspace
 
 echo "== Python client"

@@ -2,6 +2,9 @@
 
 /// `srpo-bench` end to end: every policy kind in its markdown, JSON and PNG output.
 mod bench_cli;
+/// The C and C++ clients (scripts/build-c-examples.sh builds them): golden actions, bad
+/// input, a replaced server, valgrind, the C++ controller's loop.
+mod c_client;
 /// Hostile and mutated model files: every one a typed error, no panic, bounded memory.
 mod corpus;
 /// The forward pass against PyTorch's golden outputs, through both import paths.
