@@ -99,6 +99,11 @@ struct Cli {
     /// The srpo-server binary (default: next to this one).
     #[arg(long)]
     server_bin: Option<PathBuf>,
+    /// The C++ client example (examples/cpp-controller, built by scripts/build-c-examples.sh)
+    /// for the C++ rows (SRPO through the C ABI, spin and block). Default: target/c-examples/
+    /// of this binary's target directory, when it is there; without it the rows are skipped.
+    #[arg(long)]
+    cpp_client: Option<PathBuf>,
     /// No progress bar (log lines instead).
     #[arg(long)]
     no_progress: bool,
@@ -340,6 +345,9 @@ enum Transport {
     /// Publish an observation, receive the action (`srpo-server --mode stream`).
     StreamSpin,
     StreamBlock,
+    /// The C++ client (`examples/cpp-controller --ping`) over the C ABI.
+    CppSpin,
+    CppBlock,
 }
 
 impl Transport {
@@ -352,6 +360,8 @@ impl Transport {
             Transport::Tcp => "TCP loopback blocking",
             Transport::StreamSpin => "iceoryx2 stream spin",
             Transport::StreamBlock => "iceoryx2 stream block",
+            Transport::CppSpin => "C++ client, iceoryx2 spin",
+            Transport::CppBlock => "C++ client, iceoryx2 block",
         }
     }
 }
@@ -407,9 +417,10 @@ impl Variant {
                 format!("in-process, {} {threads}", self.threads)
             }
             (Transport::Uds, Some(_)) => "UDS blocking + same forward".into(),
-            (Transport::IoxBlock | Transport::StreamBlock, Some(PolicyKind::Srpo))
-                if self.adaptive =>
-            {
+            (
+                Transport::IoxBlock | Transport::StreamBlock | Transport::CppBlock,
+                Some(PolicyKind::Srpo),
+            ) if self.adaptive => {
                 format!(
                     "{}, polling window: server {} µs, client {} µs",
                     self.transport.name(),
@@ -438,6 +449,7 @@ struct Row {
 struct Ctx {
     me: PathBuf,
     server_bin: PathBuf,
+    cpp_client: Option<PathBuf>,
     pin: bool,
     dir: tempfile::TempDir,
     models: PathBuf,
@@ -472,6 +484,30 @@ impl Ctx {
             .args(["--policy", kind.name()])
             .args(["--sampler-threads", &threads.max(1).to_string()]);
         self.iox_args(&mut cmd, root);
+        cmd
+    }
+
+    /// The server of an SRPO or sampler row: block mode's polling window as the variant says,
+    /// pinned to CPU 1 with --pin.
+    fn policy_server(
+        &self,
+        v: &Variant,
+        kind: PolicyKind,
+        service: &str,
+        root: &Path,
+        wait: &str,
+        cli: &Cli,
+    ) -> Command {
+        let mut cmd = self.server(service, root, wait, kind, v.threads);
+        let spin = if v.adaptive {
+            cli.server_block_spin_us
+        } else {
+            0
+        };
+        cmd.args(["--block-spin-us", &spin.to_string()]);
+        if self.pin {
+            cmd.args(["--pin-cpu", "1"]);
+        }
         cmd
     }
 
@@ -519,7 +555,8 @@ fn builtin_model() -> Result<ModelFile> {
     .map_err(|e| anyhow!("building the benchmark model: {e}"))
 }
 
-fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
+/// `cpp`: the C++ client is there, so SRPO gets its C++ rows.
+fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
     let obs = model.policy.obs_dim();
     let mut kinds = Vec::new();
     for name in &cli.policies {
@@ -562,6 +599,10 @@ fn variants(cli: &Cli, model: &ModelFile) -> Result<Vec<Variant>> {
             out.push(v(kind, Transport::IoxSpin, false, 1));
             out.push(v(kind, Transport::IoxBlock, true, 1));
             out.push(v(kind, Transport::IoxBlock, false, 1));
+            if cpp {
+                out.push(v(kind, Transport::CppSpin, false, 1));
+                out.push(v(kind, Transport::CppBlock, true, 1));
+            }
             out.push(v(kind, Transport::Uds, false, 1));
             out.push(v(kind, Transport::StreamSpin, false, 1));
             out.push(v(kind, Transport::StreamBlock, true, 1));
@@ -638,10 +679,29 @@ fn orchestrate(cli: &Cli) -> Result<()> {
     std::fs::create_dir(&models)?;
     let model_file = models.join(default_file_name(model.info.model_version));
     model.write_atomic(&model_file)?;
-    let variants = variants(cli, &model)?;
+    let cpp_client = match &cli.cpp_client {
+        Some(p) if p.is_file() => Some(p.clone()),
+        Some(p) => bail!("--cpp-client {}: not a file", p.display()),
+        None => {
+            // target/<profile>/srpo-bench -> target/c-examples/cpp-controller
+            let auto = me
+                .parent()
+                .and_then(Path::parent)
+                .map(|t| t.join("c-examples/cpp-controller"));
+            let found = auto.filter(|p| p.is_file());
+            if found.is_none() {
+                eprintln!(
+                    "note: no C++ rows (build the C++ client with scripts/build-c-examples.sh, or pass --cpp-client)"
+                );
+            }
+            found
+        }
+    };
+    let variants = variants(cli, &model, cpp_client.is_some())?;
     let mut ctx = Ctx {
         me,
         server_bin,
+        cpp_client,
         pin: cli.pin,
         domain: format!("bench{}", std::process::id()),
         dir,
@@ -852,16 +912,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
         Transport::IoxSpin | Transport::IoxBlock => {
             let mut cmd;
             if let Some(kind) = v.policy {
-                cmd = ctx.server(&service, &root, wait, kind, v.threads);
-                let spin = if v.adaptive {
-                    cli.server_block_spin_us
-                } else {
-                    0
-                };
-                cmd.args(["--block-spin-us", &spin.to_string()]);
-                if ctx.pin {
-                    cmd.args(["--pin-cpu", "1"]);
-                }
+                cmd = ctx.policy_server(v, kind, &service, &root, wait, cli);
             } else {
                 cmd = Command::new(&ctx.me);
                 cmd.args([
@@ -916,6 +967,45 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
             })();
             stop(child);
             result?;
+        }
+        Transport::CppSpin | Transport::CppBlock => {
+            let kind = v.policy.unwrap_or(PolicyKind::Srpo);
+            let cpp = ctx
+                .cpp_client
+                .clone()
+                .ok_or_else(|| anyhow!("no C++ client for {}", v.label(cli)))?;
+            let child = spawn(ctx.policy_server(v, kind, &service, &root, wait, cli))?;
+            let block_spin = if v.adaptive {
+                cli.client_block_spin_us
+            } else {
+                0
+            };
+            // the C++ process inherits this one's CPU affinity (--pin)
+            let out = Command::new(&cpp)
+                .args(["--service", &service, "--domain", &ctx.domain])
+                .arg("--iox-root")
+                .arg(&root)
+                .args(["--wait", wait, "--timeout-ms", "5000"])
+                .args(["--block-spin-us", &block_spin.to_string()])
+                .args(["--ping", &n.to_string(), "--warmup", &warm.to_string()])
+                .args(["--gap-us", &gap.as_micros().to_string(), "--samples"])
+                .output();
+            stop(child);
+            let out = out.with_context(|| cpp.display().to_string())?;
+            if !out.status.success() {
+                bail!(
+                    "{}: {}",
+                    cpp.display(),
+                    String::from_utf8_lossy(&out.stderr).trim()
+                );
+            }
+            for line in String::from_utf8_lossy(&out.stdout).lines() {
+                let ns: u64 = line
+                    .trim()
+                    .parse()
+                    .with_context(|| format!("{}: {line:?}", cpp.display()))?;
+                hist.saturating_record(ns);
+            }
         }
         Transport::StreamSpin | Transport::StreamBlock => {
             let kind = v.policy.unwrap_or(PolicyKind::Srpo);
@@ -1122,6 +1212,7 @@ fn report(rows: &[Row], quality: &[Quality], cli: &Cli, model: &ModelFile) -> Re
         }));
     }
     md.push_str(&ratios(&rows));
+    md.push_str(&clients_table(&rows));
     md.push_str(&batch_table(&rows, cli));
     let mut quality_json = Vec::new();
     if !quality.is_empty() {
@@ -1218,6 +1309,44 @@ fn p50(rows: &[&Row], policy: &str, pred: impl Fn(&Variant) -> bool) -> Option<f
     rows.iter()
         .find(|r| r.variant.policy_name() == policy && pred(&r.variant))
         .map(|r| us(&r.hist, 0.5))
+}
+
+/// The C++ client (C ABI) against the Rust client on the same server settings, SRPO.
+fn clients_table(rows: &[&Row]) -> String {
+    let pairs = [
+        ("spin", Transport::IoxSpin, Transport::CppSpin, false),
+        (
+            "block, polling window",
+            Transport::IoxBlock,
+            Transport::CppBlock,
+            true,
+        ),
+    ];
+    let mut out = String::new();
+    for (mode, rust, cpp, adaptive) in pairs {
+        let find = |t: Transport| {
+            rows.iter().find(|r| {
+                r.variant.policy == Some(PolicyKind::Srpo)
+                    && r.variant.transport == t
+                    && r.variant.adaptive == adaptive
+                    && r.variant.batch == 1
+            })
+        };
+        let (Some(r), Some(c)) = (find(rust), find(cpp)) else {
+            continue;
+        };
+        if out.is_empty() {
+            out.push_str("\n| SRPO end to end | Rust client p50 µs | C++ client p50 µs | C++ − Rust µs | Rust p99 µs | C++ p99 µs |\n|---|---:|---:|---:|---:|---:|\n");
+        }
+        let (rp, cp) = (us(&r.hist, 0.5), us(&c.hist, 0.5));
+        out.push_str(&format!(
+            "| iceoryx2 {mode} | {rp:.2} | {cp:.2} | {:+.2} | {:.2} | {:.2} |\n",
+            cp - rp,
+            us(&r.hist, 0.99),
+            us(&c.hist, 0.99)
+        ));
+    }
+    out
 }
 
 /// How many times faster SRPO answers than each sampler, per path and transport.
