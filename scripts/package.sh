@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds the Debian package srpo-serve_<version>_<arch>.deb with cargo-deb: srpo-server,
-# srpo-client, srpo-model, the systemd unit srpo-server@.service, /etc/srpo-serve/example.toml
-# and the docs (the [package.metadata.deb] section of server/Cargo.toml).
+# srpo-client, srpo-model, the systemd unit srpo-server@.service, /etc/srpo-serve/example.toml,
+# the docs and the C client (the [package.metadata.deb] section of server/Cargo.toml).
 #   bash scripts/package.sh                          # release build -> target/debian/
 #   bash scripts/package.sh --profile dev --out DIR  # the debug build (what the tests package)
 # Install it with: apt install ./target/debian/srpo-serve_*.deb
@@ -10,11 +10,13 @@ cd "$(dirname "$0")/.."
 
 profile=release
 out=target/debian
+fast=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --profile) profile=$2; shift 2 ;;
         --out) out=$2; shift 2 ;;
-        *) echo "usage: $0 [--profile release|dev] [--out DIR]" >&2; exit 2 ;;
+        --fast) fast=--fast; shift ;;   # lighter compression (the tests' debug package)
+        *) echo "usage: $0 [--profile release|dev] [--out DIR] [--fast]" >&2; exit 2 ;;
     esac
 done
 
@@ -24,6 +26,9 @@ if ! cargo deb --version 2>/dev/null | grep -q "$cargo_deb_version"; then
     cargo install cargo-deb --locked --version "$cargo_deb_version" --quiet
 fi
 cargo build --profile "$profile" --quiet -p srpo-server -p srpo-client-cli -p srpo-model-cli --bins
+# the C client as it lands under /usr (assets of [package.metadata.deb])
+rm -rf target/deb-stage
+bash scripts/install-c-client.sh --profile "$profile" --prefix /usr --destdir target/deb-stage > /dev/null
 mkdir -p "$out"
-# --no-build: the three packages' binaries were built above (cargo-deb builds only one package)
-cargo deb -p srpo-server --no-build --profile "$profile" --quiet --output "$out/"
+# --no-build: the binaries were built above (cargo-deb builds only one package's)
+cargo deb -p srpo-server --no-build --profile "$profile" --quiet $fast --output "$out/"

@@ -11,15 +11,17 @@ hang=300   # seconds: only catches hangs (srpo_tests::HANG)
 work=$(mktemp -d)
 domain="pkg$$"
 server_pid=""
+installed=""
 cleanup() {
     if [ -n "$server_pid" ]; then kill -TERM "$server_pid" 2>/dev/null || true; wait "$server_pid" 2>/dev/null || true; fi
+    if [ -n "$installed" ]; then apt-get remove --purge -y srpo-serve > /dev/null 2>&1 || true; fi
     rm -rf "$work"
     rm -f /dev/shm/srpo_"${domain}"_*
 }
 trap cleanup EXIT
 fail() { echo "test-package: $*" >&2; exit 1; }
 
-bash scripts/package.sh --profile dev --out "$work/deb" 2>"$work/package.log" || { cat "$work/package.log" >&2; fail "packaging failed"; }
+bash scripts/package.sh --profile dev --fast --out "$work/deb" 2>"$work/package.log" || { cat "$work/package.log" >&2; fail "packaging failed"; }
 debs=("$work"/deb/srpo-serve_*.deb)
 [ ${#debs[@]} -eq 1 ] && [ -f "${debs[0]}" ] || fail "expected one srpo-serve_*.deb, found: ${debs[*]}"
 deb=${debs[0]}
@@ -28,7 +30,10 @@ echo "== contents of $(basename "$deb")"
 dpkg-deb --contents "$deb" | awk '{print $6}' | sed 's#^\./#/#' > "$work/contents"
 for path in /usr/bin/srpo-server /usr/bin/srpo-client /usr/bin/srpo-model \
     /lib/systemd/system/srpo-server@.service /etc/srpo-serve/example.toml \
-    /usr/share/doc/srpo-serve/DEPLOYING.md /usr/share/doc/srpo-serve/copyright; do
+    /usr/share/doc/srpo-serve/DEPLOYING.md /usr/share/doc/srpo-serve/copyright \
+    /usr/include/srpo_client.h /usr/include/srpo_client.hpp /usr/lib/libsrpo_client.so \
+    /usr/lib/libsrpo_client.a /usr/lib/pkgconfig/srpo_client.pc \
+    /usr/lib/cmake/srpo_client/srpo_clientConfig.cmake; do
     grep -qx "$path" "$work/contents" || fail "$path is not in the package"
 done
 [ "$(dpkg-deb --field "$deb" Package)" = srpo-serve ] || fail "package name"
@@ -94,13 +99,16 @@ answer=$(serve_and_ask "$root" "")
 if [ "${SRPO_PACKAGE_INSTALL:-0}" = 1 ]; then
     # only where the machine is thrown away after (.ci/run): this changes the system
     echo "== apt install, for real; the installed server, as its user, answers a client"
+    installed=1
     apt-get install -y --no-install-recommends "$deb" > "$work/apt.log" 2>&1 || { cat "$work/apt.log" >&2; fail "apt-get install"; }
     getent passwd srpo > /dev/null || fail "postinst did not create the srpo user"
     [ "$(stat -c %U /var/lib/srpo-serve/models)" = srpo ] || fail "/var/lib/srpo-serve/models is not srpo's"
     /usr/bin/srpo-server --config /etc/srpo-serve/example.toml --check > /dev/null || fail "installed example config"
     chmod o+rx "$work"
     answer=$(serve_and_ask "" srpo)
+    pkg-config --libs srpo_client | grep -q -- -lsrpo_client || fail "pkg-config does not find the installed C client"
     apt-get remove --purge -y srpo-serve > "$work/apt.log" 2>&1 || { cat "$work/apt.log" >&2; fail "apt-get remove --purge"; }
+    installed=""
     [ ! -e /usr/bin/srpo-server ] || fail "purge left /usr/bin/srpo-server"
     ! getent passwd srpo > /dev/null || fail "purge left the srpo user"
 fi
