@@ -53,13 +53,6 @@ enum Command {
     /// `SRPO_policy.` prefix of `SRPO.state_dict()` is accepted, and `diffusion_behavior.*` and
     /// critic (`q0.*`, `q0_target.*`, `vf.*`) tensors are kept as the optional components.
     /// Dims come from the shapes.
-    /// Turn a PyTorch state_dict (.safetensors without srpo metadata, or .pth from
-    /// `torch.save`) into a versioned model file in DIR, written atomically.
-    ///
-    /// Tensor names follow SRPO's `Dirac_Policy` (`net.0.weight`, ... `[out, in]`); the
-    /// `SRPO_policy.` prefix of `SRPO.state_dict()` is accepted, and `diffusion_behavior.*` and
-    /// critic (`q0.*`, `q0_target.*`, `vf.*`) tensors are kept as the optional components.
-    /// Dims come from the shapes.
     Import(commands::ImportArgs),
     /// List the forward kernels and which this CPU supports.
     Kernels,

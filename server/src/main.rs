@@ -45,7 +45,8 @@ use srpo_server::{ActorConfig, Config, PolicyKind, StreamConfig, WaitMode};
 #[serde(rename_all = "kebab-case")]
 struct Args {
     /// TOML file of settings, one key per long flag (`max-clients = 8`); flags and
-    /// environment variables override it. Example: packaging/srpo-server.toml.
+    /// environment variables override it. Example: packaging/srpo-server.toml
+    /// (installed as /etc/srpo-serve/example.toml).
     #[arg(long, value_name = "FILE")]
     #[serde(skip)]
     config: Option<PathBuf>,
