@@ -655,12 +655,12 @@ fn block_loop(
 
 #[cfg(target_os = "linux")]
 fn pin_to(cpu: usize) {
-    match core_affinity::get_core_ids()
-        .and_then(|ids| ids.into_iter().find(|c| c.id == cpu))
-        .map(core_affinity::set_for_current)
-    {
-        Some(true) => tracing::info!(cpu, "pinned the serving thread"),
-        _ => tracing::warn!(cpu, "could not pin the serving thread; running unpinned"),
+    // any CPU the kernel allows, not only those of the inherited mask: get_core_ids lists only
+    // the latter, so a server started by a process pinned elsewhere could never be pinned
+    if core_affinity::set_for_current(core_affinity::CoreId { id: cpu }) {
+        tracing::info!(cpu, "pinned the serving thread");
+    } else {
+        tracing::warn!(cpu, "could not pin the serving thread; running unpinned");
     }
 }
 

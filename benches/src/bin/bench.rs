@@ -200,10 +200,9 @@ fn main() -> Result<()> {
 
 #[cfg(target_os = "linux")]
 fn pin_to(cpu: usize) {
-    let ok = core_affinity::get_core_ids()
-        .and_then(|ids| ids.into_iter().find(|c| c.id == cpu))
-        .map(core_affinity::set_for_current);
-    if ok != Some(true) {
+    // any CPU the kernel allows: the echo servers are children of this process, which pinned
+    // itself to CPU 0, and get_core_ids would list only that one
+    if !core_affinity::set_for_current(core_affinity::CoreId { id: cpu }) {
         eprintln!("warning: could not pin to CPU {cpu}");
     }
 }
@@ -900,7 +899,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
         vec![]
     };
     let wait = match v.transport {
-        Transport::IoxSpin | Transport::StreamSpin => "spin",
+        Transport::IoxSpin | Transport::StreamSpin | Transport::CppSpin => "spin",
         _ => "block",
     };
     let obs: Vec<f32> = (0..v.obs * v.batch)
