@@ -45,6 +45,22 @@ pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
     path
 }
 
+/// A C or C++ example built by `scripts/build-c-examples.sh` (into `target/c-examples/`, or
+/// `$SRPO_C_EXAMPLES`); panics, saying how to build it, when it is missing.
+pub fn c_example(name: &str) -> PathBuf {
+    let dir = std::env::var_os("SRPO_C_EXAMPLES").map_or_else(
+        || Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/c-examples"),
+        PathBuf::from,
+    );
+    let path = dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: run `bash scripts/build-c-examples.sh` first (scripts/test.sh does)",
+        path.display()
+    );
+    path
+}
+
 /// Imports the hopper fixture policy into `models` with the real `srpo-model import` (as a
 /// user would), as version 1.
 pub fn import_hopper(models: &Path) {

@@ -1,6 +1,6 @@
 use std::process::Command;
 
-use srpo_tests::procs::cargo_bin;
+use srpo_tests::procs::{c_example, cargo_bin};
 
 #[test]
 fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
@@ -25,6 +25,9 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
         .args(["--no-progress", "--max-seconds", "1200"])
         .arg("--server-bin")
         .arg(&server)
+        // the C++ client's rows: scripts/test.sh builds it before the tests
+        .arg("--cpp-client")
+        .arg(c_example("cpp-controller"))
         .arg("--out")
         .arg(out.path())
         .arg("--json")
@@ -54,8 +57,17 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
             assert!(row["transport"].is_string(), "{row}");
         }
     }
-    // the stream path and the batched rows, with their cost per observation
-    for transport in ["iceoryx2 stream spin", "iceoryx2 stream block"] {
+    // the stream path, the C++ client, and the batched rows with their cost per observation
+    assert!(
+        stdout.contains("| SRPO end to end | Rust client p50 µs | C++ client p50 µs"),
+        "{stdout}"
+    );
+    for transport in [
+        "iceoryx2 stream spin",
+        "iceoryx2 stream block",
+        "C++ client, iceoryx2 spin",
+        "C++ client, iceoryx2 block",
+    ] {
         assert!(
             rows.iter().any(|r| r["transport"]
                 .as_str()

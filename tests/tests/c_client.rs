@@ -4,27 +4,12 @@
 //! C++ controller's fixed-rate loop.
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::Duration;
 
-use srpo_tests::procs::{IoxEnv, Proc, import_hopper, start_server};
+use srpo_tests::procs::{IoxEnv, Proc, c_example, import_hopper, start_server};
 use srpo_tests::{HANG, golden};
-
-/// Where scripts/build-c-examples.sh put the examples.
-fn example(name: &str) -> PathBuf {
-    let dir = std::env::var_os("SRPO_C_EXAMPLES").map_or_else(
-        || Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/c-examples"),
-        PathBuf::from,
-    );
-    let path = dir.join(name);
-    assert!(
-        path.is_file(),
-        "{} is missing: run `bash scripts/build-c-examples.sh` first (scripts/test.sh does)",
-        path.display()
-    );
-    path
-}
 
 fn tmp() -> tempfile::TempDir {
     tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"))
@@ -45,7 +30,7 @@ struct Act {
 
 impl Act {
     fn spawn(env: &IoxEnv, service: &str, wrapper: &[&str], stderr: &Path) -> Self {
-        let act = example("srpo-act");
+        let act = c_example("srpo-act");
         let mut cmd = match wrapper.split_first() {
             Some((program, args)) => {
                 let mut c = Command::new(program);
@@ -266,7 +251,7 @@ fn the_cpp_controller_runs_its_fixed_rate_loop_against_a_server() {
         "c/cpp",
         &logs.path().join("server.log"),
     );
-    let out = Command::new(example("cpp-controller"))
+    let out = Command::new(c_example("cpp-controller"))
         .args(["--service", "c/cpp", "--domain", &env.domain])
         .arg("--iox-root")
         .arg(env.root())
