@@ -151,7 +151,7 @@ fn the_c_client_answers_the_golden_observations_as_pytorch_does_and_reports_bad_
 }
 
 #[test]
-fn the_c_client_sees_server_gone_then_answers_from_the_replacement() {
+fn the_c_client_sees_server_gone_then_answers_from_each_replacement() {
     let env = IoxEnv::new("cgone");
     let (models, logs) = (tmp(), tmp());
     let mut server = hopper_server(&env, models.path(), "c/gone", &logs.path().join("s1.log"));
@@ -166,18 +166,43 @@ fn the_c_client_sees_server_gone_then_answers_from_the_replacement() {
     );
     // the replacement serves a new version; the same client reconnects by itself
     import_hopper(models.path());
-    let _server2 = start_server(
+    let mut server2 = start_server(
         &env,
         models.path(),
         "c/gone",
         "block",
         &logs.path().join("s2.log"),
     );
+    let answer = reconnect(&mut act, &obs);
+    assert_eq!(parse_answer(&answer).0, 2, "{answer}");
+    // killed with -9 this time: its port lingers until the replacement cleans it up, so the
+    // client may time out before it sees the server gone; then the third server answers
+    server2.kill9();
+    let lost = act.ask(&obs);
+    assert!(
+        lost.starts_with("error SRPO_CODE_SERVER_GONE")
+            || lost.starts_with("error SRPO_CODE_TIMEOUT"),
+        "{lost}"
+    );
+    let _server3 = start_server(
+        &env,
+        models.path(),
+        "c/gone",
+        "block",
+        &logs.path().join("s3.log"),
+    );
+    assert_eq!(parse_answer(&reconnect(&mut act, &obs)).0, 2);
+    assert!(act.finish().success());
+}
+
+/// Asks until an answer comes (a replaced server is found again by the same client); only
+/// "gone" and "timeout" may come before it.
+fn reconnect(act: &mut Act, obs: &str) -> String {
     let deadline = std::time::Instant::now() + HANG;
-    let answer = loop {
-        let line = act.ask(&obs);
+    loop {
+        let line = act.ask(obs);
         if !line.starts_with("error") {
-            break line;
+            return line;
         }
         assert!(
             line.contains("SRPO_CODE_SERVER_GONE") || line.contains("SRPO_CODE_TIMEOUT"),
@@ -188,9 +213,7 @@ fn the_c_client_sees_server_gone_then_answers_from_the_replacement() {
             "never reconnected: {line}"
         );
         std::thread::sleep(Duration::from_millis(20));
-    };
-    assert_eq!(parse_answer(&answer).0, 2, "{answer}");
-    assert!(act.finish().success());
+    }
 }
 
 /// `srpo-act` under valgrind answering `n` requests: (exit status, the report).
