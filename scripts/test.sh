@@ -20,10 +20,12 @@ need systemd-analyze systemd
 # the C and C++ examples the tests run (tests/tests/c_client.rs); installs cmake, g++,
 # pkg-config and valgrind when missing
 bash scripts/build-c-examples.sh
+# every binary the tests start, built once up front: a test that finds one missing builds it
+# itself (procs::cargo_bin), serialised, while the other tests wait on it
+cargo build --workspace --bins --quiet
 cargo test --workspace
 
 echo "== Python client"
-cargo build --workspace --bins --quiet   # the binaries the Python tests start
 venv=${SRPO_VENV:-.venv}
 if ! python3 -m venv --help >/dev/null 2>&1; then
     apt-get install -y --no-install-recommends python3-venv
