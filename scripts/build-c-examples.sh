@@ -19,7 +19,10 @@ need valgrind valgrind
 
 prefix=$PWD/target/c-client
 out=$PWD/target/c-examples
-bash scripts/install-c-client.sh --profile dev --prefix "$prefix" > /dev/null
+# the workspace's selection, as scripts/test.sh builds: `-p srpo-client-ffi` alone would resolve
+# the shared dependencies' features differently and build them twice
+cargo build --quiet --workspace --bins --lib
+bash scripts/install-c-client.sh --profile dev --no-build --prefix "$prefix" > /dev/null
 mkdir -p "$out"
 cmake -S examples/cpp-controller -B "$out/cpp-build" -DCMAKE_PREFIX_PATH="$prefix" -DCMAKE_BUILD_TYPE=Release > "$out/cmake.log" \
     || { cat "$out/cmake.log" >&2; exit 1; }

@@ -7,22 +7,25 @@
 #   PREFIX/lib/cmake/srpo_client/                  (find_package(srpo_client))
 # Usage: bash scripts/install-c-client.sh [--prefix DIR (default /usr/local)]
 #            [--profile release|dev] [--destdir DIR (staging root, as DESTDIR)]
+#            [--no-build (the library of that profile is built already)]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 prefix=/usr/local
 profile=release
 destdir=""
+build=1
 while [ $# -gt 0 ]; do
     case "$1" in
         --prefix) prefix=$2; shift 2 ;;
         --profile) profile=$2; shift 2 ;;
         --destdir) destdir=$2; shift 2 ;;
-        *) echo "usage: $0 [--prefix DIR] [--profile release|dev] [--destdir DIR]" >&2; exit 2 ;;
+        --no-build) build=0; shift ;;
+        *) echo "usage: $0 [--prefix DIR] [--profile release|dev] [--destdir DIR] [--no-build]" >&2; exit 2 ;;
     esac
 done
 
-cargo build --quiet --profile "$profile" -p srpo-client-ffi
+[ "$build" = 0 ] || cargo build --quiet --profile "$profile" -p srpo-client-ffi
 out=target/$([ "$profile" = dev ] && echo debug || echo "$profile")
 version=$(sed -n 's/^version = "\(.*\)"/\1/p' Cargo.toml | head -1)
 root="$destdir$prefix"

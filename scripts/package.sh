@@ -25,10 +25,18 @@ cargo_deb_version=3.8.0
 if ! cargo deb --version 2>/dev/null | grep -q "$cargo_deb_version"; then
     cargo install cargo-deb --locked --version "$cargo_deb_version" --quiet
 fi
-cargo build --profile "$profile" --quiet -p srpo-server -p srpo-client-cli -p srpo-model-cli --bins
+# dev (the tests): the workspace's selection, which scripts/test.sh has built already (a
+# narrower -p list resolves the dependencies' features anew and rebuilds them); release:
+# only what the package holds
+if [ "$profile" = dev ]; then
+    selection=(--workspace)
+else
+    selection=(-p srpo-server -p srpo-client-cli -p srpo-model-cli -p srpo-client-ffi)
+fi
+cargo build --profile "$profile" --quiet "${selection[@]}" --bins --lib
 # the C client as it lands under /usr (assets of [package.metadata.deb])
 rm -rf target/deb-stage
-bash scripts/install-c-client.sh --profile "$profile" --prefix /usr --destdir target/deb-stage > /dev/null
+bash scripts/install-c-client.sh --profile "$profile" --no-build --prefix /usr --destdir target/deb-stage > /dev/null
 mkdir -p "$out"
 # --no-build: the binaries were built above (cargo-deb builds only one package's)
 cargo deb -p srpo-server --no-build --profile "$profile" --quiet $fast --output "$out/"

@@ -17,12 +17,10 @@ need() {
 need promtool prometheus
 need systemd-analyze systemd
 
-# the C and C++ examples the tests run (tests/tests/c_client.rs); installs cmake, g++,
-# pkg-config and valgrind when missing
+# every binary the tests start, and the C and C++ examples (tests/tests/c_client.rs), built
+# up front with the workspace's selection (procs::cargo_bin's build is then a no-op); installs
+# cmake, g++, pkg-config and valgrind when missing
 bash scripts/build-c-examples.sh
-# every binary the tests start, built once up front: a test that finds one missing builds it
-# itself (procs::cargo_bin), serialised, while the other tests wait on it
-cargo build --workspace --bins --quiet
 cargo test --workspace
 
 echo "== Python client"

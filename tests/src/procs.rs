@@ -9,11 +9,15 @@ use std::time::{Duration, Instant};
 
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 
-static BUILT: Mutex<Vec<String>> = Mutex::new(Vec::new());
+/// Whether this process has run the workspace build.
+static BUILT: Mutex<bool> = Mutex::new(false);
 
-/// Path of a workspace binary, built (once per process) in the caller's profile if cargo has
-/// not built it already. Works from a test (`target/<profile>/deps/<test>`) and from a
-/// workspace binary (`target/<profile>/<bin>`).
+/// Path of a workspace binary, built in the caller's profile if cargo has not built it
+/// already: the first call of a process runs `cargo build --workspace --bins`, the command
+/// scripts/test.sh builds with, so it is a no-op there. (`-p PACKAGE --bin BIN` would resolve
+/// the dependencies' features for that package alone and rebuild them, every time, for
+/// minutes.) Works from a test (`target/<profile>/deps/<test>`) and from a workspace binary
+/// (`target/<profile>/<bin>`).
 pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_else(|e| panic!("current_exe: {e}"));
     let mut profile_dir = exe
@@ -25,11 +29,15 @@ pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
     }
     let path = profile_dir.join(bin);
     let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
-    if !built.iter().any(|b| b == bin) {
+    if !*built {
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         let mut cmd = Command::new(env!("CARGO"));
-        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
-            .args(["build", "--quiet", "-p", package, "--bin", bin]);
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
+            "build",
+            "--quiet",
+            "--workspace",
+            "--bins",
+        ]);
         if release {
             cmd.arg("--release");
         }
@@ -38,10 +46,15 @@ pub fn cargo_bin(package: &str, bin: &str) -> PathBuf {
             .unwrap_or_else(|e| panic!("running cargo build: {e}"));
         assert!(
             status.success(),
-            "cargo build -p {package} --bin {bin} failed"
+            "cargo build --workspace --bins failed (for {package}'s {bin})"
         );
-        built.push(bin.to_string());
+        *built = true;
     }
+    assert!(
+        path.is_file(),
+        "{package} has no binary {bin} at {}",
+        path.display()
+    );
     path
 }
 
