@@ -7,11 +7,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-need() {
-    command -v "$1" >/dev/null && return
-    apt-get install -y --no-install-recommends "$2" >/dev/null \
-        || { apt-get update >/dev/null && apt-get install -y --no-install-recommends "$2" >/dev/null; }
-}
+# shellcheck source=scripts/need.sh
+source scripts/need.sh
 need cmake cmake
 need g++ g++
 need pkg-config pkg-config

@@ -8,12 +8,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# need COMMAND PACKAGE: install PACKAGE with apt-get unless COMMAND is on the PATH
-need() {
-    command -v "$1" >/dev/null && return
-    apt-get install -y --no-install-recommends "$2" >/dev/null \
-        || { apt-get update >/dev/null && apt-get install -y --no-install-recommends "$2" >/dev/null; }
-}
+# shellcheck source=scripts/need.sh
+source scripts/need.sh
 need promtool prometheus
 need systemd-analyze systemd
 
