@@ -41,7 +41,10 @@ fn watch(
     tx: mpsc::Sender<()>,
 ) -> notify::Result<notify::RecommendedWatcher> {
     let mut w = notify::recommended_watcher(move |event: notify::Result<notify::Event>| {
-        if event.is_ok() {
+        // opening or reading is no change, and the rescan itself opens the directory: counted
+        // as changes, every rescan would trigger the next (an idle server scanning ~400 times
+        // a second)
+        if event.is_ok_and(|e| !matches!(e.kind, notify::EventKind::Access(_))) {
             let _ = tx.send(());
         }
     })?;
