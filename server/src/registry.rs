@@ -273,40 +273,13 @@ impl Registry {
         })?;
         let mut control = Control::default();
         let mut rejections = Vec::new();
-        let mut best: Option<(PathBuf, ModelFile)> = None;
-        for path in candidates(dir) {
-            let Some(fp) = fingerprint(&path) else {
-                continue;
-            };
-            let outcome = match read_servable(&path, &access, &actor) {
-                Ok(m) => {
-                    let outcome = Outcome::Valid {
-                        version: m.info.model_version,
-                        dims: dims_of(&m),
-                        noticed: Instant::now(),
-                    };
-                    let newer = best
-                        .as_ref()
-                        .is_none_or(|(_, b)| m.info.model_version > b.info.model_version);
-                    if newer {
-                        best = Some((path.clone(), m));
-                    }
-                    outcome
-                }
-                Err(r) => {
-                    let version = r.version;
-                    rejections.push((path.clone(), r));
-                    Outcome::Rejected { version }
-                }
-            };
-            control.known.insert(
-                path,
-                Known {
-                    fingerprint: fp,
-                    outcome,
-                },
-            );
-        }
+        // the service's dims are those of the model served first: checked after the scan
+        let best = scan(
+            dir,
+            &mut control.known,
+            |p| read_servable(p, &access, &actor),
+            |p, r| rejections.push((p.to_path_buf(), r)),
+        );
         let (path, model) = best.ok_or_else(|| LoadError::NoModel {
             path: dir.to_path_buf(),
             rejected: rejections.len(),
@@ -406,51 +379,12 @@ impl Registry {
     /// valid one if it is newer than the one served) is swapped in.
     pub fn rescan(&self) {
         let mut control = self.lock();
-        let paths = candidates(&self.dir);
-        control.known.retain(|p, _| paths.contains(p));
-        // the newest model validated in this scan, kept so a swap to it needs no second read
-        let mut fresh: Option<(PathBuf, ModelFile)> = None;
-        for path in paths {
-            let Some(fp) = fingerprint(&path) else {
-                continue;
-            };
-            if control
-                .known
-                .get(&path)
-                .is_some_and(|k| k.fingerprint == fp)
-            {
-                continue;
-            }
-            let outcome = match self.examine(&path) {
-                Ok(m) => {
-                    let version = m.info.model_version;
-                    tracing::info!(file = %path.display(), model_version = version, "new model file");
-                    let outcome = Outcome::Valid {
-                        version,
-                        dims: dims_of(&m),
-                        noticed: Instant::now(),
-                    };
-                    if fresh
-                        .as_ref()
-                        .is_none_or(|(_, f)| version > f.info.model_version)
-                    {
-                        fresh = Some((path.clone(), m));
-                    }
-                    outcome
-                }
-                Err(r) => {
-                    self.count_rejection(&path, &r);
-                    Outcome::Rejected { version: r.version }
-                }
-            };
-            control.known.insert(
-                path,
-                Known {
-                    fingerprint: fp,
-                    outcome,
-                },
-            );
-        }
+        let fresh = scan(
+            &self.dir,
+            &mut control.known,
+            |p| self.examine(p),
+            |p, r| self.count_rejection(p, &r),
+        );
         // without a pin only a newer version moves the server: files vanishing (a directory
         // being removed, the newest file deleted) never roll it back to an older one
         let serving = self.current().version;
@@ -620,6 +554,60 @@ impl Registry {
         rows.truncate(max);
         rows
     }
+}
+
+/// The one directory scan, at start-up and on every rescan: forgets files that vanished,
+/// examines new or changed ones (an unchanged file is not read again, whatever its outcome),
+/// records each outcome in `known` and returns the newest valid model this scan read (kept, so
+/// swapping to it needs no second read). `rejected` hears of every rejection.
+fn scan(
+    dir: &Path,
+    known: &mut BTreeMap<PathBuf, Known>,
+    examine: impl Fn(&Path) -> Result<ModelFile, Rejection>,
+    mut rejected: impl FnMut(&Path, Rejection),
+) -> Option<(PathBuf, ModelFile)> {
+    let paths = candidates(dir);
+    known.retain(|p, _| paths.contains(p));
+    let mut fresh: Option<(PathBuf, ModelFile)> = None;
+    for path in paths {
+        let Some(fp) = fingerprint(&path) else {
+            continue;
+        };
+        if known.get(&path).is_some_and(|k| k.fingerprint == fp) {
+            continue;
+        }
+        let outcome = match examine(&path) {
+            Ok(m) => {
+                let version = m.info.model_version;
+                tracing::info!(file = %path.display(), model_version = version, "new model file");
+                let outcome = Outcome::Valid {
+                    version,
+                    dims: dims_of(&m),
+                    noticed: Instant::now(),
+                };
+                if fresh
+                    .as_ref()
+                    .is_none_or(|(_, f)| version > f.info.model_version)
+                {
+                    fresh = Some((path.clone(), m));
+                }
+                outcome
+            }
+            Err(r) => {
+                let version = r.version;
+                rejected(&path, r);
+                Outcome::Rejected { version }
+            }
+        };
+        known.insert(
+            path,
+            Known {
+                fingerprint: fp,
+                outcome,
+            },
+        );
+    }
+    fresh
 }
 
 fn candidates(dir: &Path) -> Vec<PathBuf> {
