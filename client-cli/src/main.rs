@@ -28,8 +28,8 @@ struct Cli {
     )]
     service: String,
     /// spin: busy-poll for the answer (lowest latency); block: sleep until woken.
-    #[arg(long, default_value = "block", value_parser = ["spin", "block"], global = true)]
-    wait: String,
+    #[arg(long, value_enum, default_value_t = WaitMode::Block, global = true)]
+    wait: WaitMode,
     /// Block mode: while requests go back to back, poll this many µs for each answer before
     /// sleeping (0: always sleep at once).
     #[arg(long, default_value_t = 20, global = true)]
@@ -189,7 +189,7 @@ fn run(cli: Cli) -> Result<()> {
     let opts = ClientOptions {
         timeout: Duration::from_millis(cli.timeout_ms),
         connect_timeout: Duration::from_millis(cli.connect_timeout_ms),
-        wait: WaitMode::from_name(&cli.wait).unwrap_or(WaitMode::Block),
+        wait: cli.wait,
         block_spin: Duration::from_micros(cli.block_spin_us),
         domain: cli.domain,
         iox_root: cli.iox_root,
@@ -199,7 +199,8 @@ fn run(cli: Cli) -> Result<()> {
         .with_context(|| format!("connecting to service {:?}", cli.service))?;
     match cli.command {
         Command::Act { obs, json } => {
-            let obs = srpo_wire::parse_observation(&obs).map_err(anyhow::Error::msg)?;
+            let obs =
+                srpo_policy::observation::parse_observation(&obs).map_err(anyhow::Error::msg)?;
             let a = client.act(&obs)?;
             if json {
                 println!(

@@ -313,6 +313,8 @@ pub unsafe extern "C" fn srpo_client_connect(
             domain: unsafe { opt_str(o.domain, "options.domain") }?,
             // SAFETY: NULL or NUL-terminated by the contract
             iox_root: unsafe { opt_str(o.iox_root, "options.iox_root") }?.map(PathBuf::from),
+            // the C ABI's clients always take targeted wake-ups
+            ..ClientOptions::default()
         };
         let inner = PolicyClient::connect(&service, &opts)?;
         *out = Box::into_raw(Box::new(SrpoClient {

@@ -27,8 +27,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::event::EventOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use srpo_wire::{
-    BatchHeader, BatchResponseHeader, ControlRequest, MAX_ACT, PROTOCOL_VERSION, PolicyResponse,
-    RequestHeader, ServiceNames, StatusRequest, attr, iceoryx_config,
+    BatchHeader, BatchResponseHeader, ControlRequest, Doorbell, DoorbellNames, FLAG_DOORBELL,
+    MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, Ringer, ServiceNames, StatusRequest,
+    attr, iceoryx_config,
 };
 pub use srpo_wire::{
     ControlOp, ControlResponse, ControlStatus, ServerStatus, Status, VersionState, WaitMode,
@@ -89,6 +90,11 @@ pub struct ClientOptions {
     pub connect_timeout: Duration,
     /// Spin (lowest latency) or block (no CPU while waiting) for answers.
     pub wait: WaitMode,
+    /// Block mode: sleep on this client's own doorbell, which the server rings for this
+    /// client's answers only (see `srpo_wire::doorbell`). `false`: sleep on iceoryx2's
+    /// `NAME/wake-clients` event as the Python client does, where every blocked client wakes on
+    /// every answer; kept to compare the two.
+    pub doorbell: bool,
     /// In block mode, while this client sends back to back (its previous request less than
     /// four windows ago), poll this long for the answer before sleeping: the server usually
     /// answers within microseconds, and a sleep costs a wake-up. A fixed-rate loop with larger
@@ -109,6 +115,7 @@ impl Default for ClientOptions {
             timeout: Duration::from_secs(1),
             connect_timeout: Duration::from_secs(5),
             wait: WaitMode::Block,
+            doorbell: true,
             block_spin: Duration::from_micros(20),
             expect_dims: None,
             domain: None,
@@ -226,7 +233,17 @@ struct Connection {
     batch: Option<BatchPort>,
     wake_server_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     wake_server: Notifier<ipc::Service>,
-    wake_me: Option<Listener<ipc::Service>>,
+    /// Rings the server's doorbell.
+    ringer: Ringer,
+    server_doorbell: std::os::unix::net::SocketAddr,
+    sleep: Sleep,
+}
+
+/// What a blocking client sleeps on (spin mode: nothing).
+enum Sleep {
+    Spin,
+    Doorbell(Doorbell),
+    Event(Box<Listener<ipc::Service>>),
 }
 
 impl Connection {
@@ -244,19 +261,24 @@ impl Connection {
             if let Some(r) = receive()? {
                 return Ok(Some(r));
             }
-            match &self.wake_me {
-                Some(_) if start.elapsed() < block_spin => core::hint::spin_loop(),
-                Some(listener) => {
-                    let left = timeout.saturating_sub(start.elapsed());
-                    if left.is_zero() {
-                        return Ok(None);
-                    }
-                    // a wake-up may be for another client's answer: loop and look again
+            let left = || timeout.saturating_sub(start.elapsed());
+            match &self.sleep {
+                Sleep::Doorbell(_) | Sleep::Event(_) if start.elapsed() < block_spin => {
+                    core::hint::spin_loop()
+                }
+                _ if !matches!(self.sleep, Sleep::Spin) && left().is_zero() => return Ok(None),
+                // a ring may be stale (an answer this client already polled): look again
+                Sleep::Doorbell(bell) => {
+                    bell.wait(left().min(Duration::from_millis(50)))
+                        .map_err(ipc("waiting on the doorbell"))?;
+                }
+                // a wake-up may be for another client's answer: loop and look again
+                Sleep::Event(listener) => {
                     listener
-                        .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
+                        .timed_wait(|_| {}, left().min(Duration::from_millis(50)))
                         .map_err(ipc("waiting"))?;
                 }
-                None => {
+                Sleep::Spin => {
                     spins = spins.wrapping_add(1);
                     if spins.is_multiple_of(1024) && start.elapsed() >= timeout {
                         return Ok(None);
@@ -267,19 +289,30 @@ impl Connection {
         }
     }
 
-    /// Wakes the server if it blocks (a spinning server has no listener and needs no syscall).
+    /// Wakes the server if it blocks (a spinning server has no listener and needs no
+    /// syscall): its doorbell, or iceoryx2's event when the doorbell is not there (a server
+    /// that has not bound it yet, or one that predates doorbells).
     fn wake_server(&self) -> Result<(), ClientError> {
         if self
             .wake_server_service
             .dynamic_config()
             .number_of_listeners()
             > 0
+            && self.ringer.ring(&self.server_doorbell).is_err()
         {
             self.wake_server
                 .notify()
                 .map_err(ipc("waking the server"))?;
         }
         Ok(())
+    }
+
+    /// The request flags that say how this client waits.
+    fn flags(&self) -> u32 {
+        match self.sleep {
+            Sleep::Doorbell(_) => FLAG_DOORBELL,
+            Sleep::Spin | Sleep::Event(_) => 0,
+        }
     }
 }
 
@@ -444,15 +477,24 @@ impl PolicyClient {
             .notifier_builder()
             .create()
             .map_err(ipc("creating the notifier"))?;
-        let wake_me = match self.opts.wait {
-            WaitMode::Spin => None,
-            WaitMode::Block => Some(
+        let doorbells = DoorbellNames::new(self.node.config(), &self.names.policy);
+        let sleep = match (self.opts.wait, self.opts.doorbell) {
+            (WaitMode::Spin, _) => Sleep::Spin,
+            (WaitMode::Block, true) => Sleep::Doorbell(
+                doorbells
+                    .client(port.id().value())
+                    .and_then(|addr| Doorbell::bind(&addr))
+                    .map_err(ipc("binding the doorbell"))?,
+            ),
+            (WaitMode::Block, false) => Sleep::Event(Box::new(
                 event(&self.names.wake_clients)?
                     .listener_builder()
                     .create()
                     .map_err(ipc("creating the listener"))?,
-            ),
+            )),
         };
+        let ringer = Ringer::new().map_err(ipc("creating the ringer"))?;
+        let server_doorbell = doorbells.server().map_err(ipc("the server's doorbell"))?;
         self.obs_dim = obs_dim;
         self.act_dim = act_dim;
         self.conn = Some(Connection {
@@ -463,7 +505,9 @@ impl PolicyClient {
             batch: None,
             wake_server_service,
             wake_server,
-            wake_me,
+            ringer,
+            server_doorbell,
+            sleep,
         });
         Ok(())
     }
@@ -557,9 +601,9 @@ impl PolicyClient {
                 found: action.len(),
             });
         }
-        let header = |seq| RequestHeader {
+        let header = |seq, flags| RequestHeader {
             protocol,
-            flags: 0,
+            flags,
             seq,
             deadline_unix_ns,
         };
@@ -602,7 +646,8 @@ impl PolicyClient {
                 found: actions.len(),
             });
         }
-        let header = |seq| BatchHeader {
+        // the server rings a batch's doorbell whether or not the client sleeps on one
+        let header = |seq, _flags| BatchHeader {
             protocol: PROTOCOL_VERSION,
             count: count as u32,
             seq,
@@ -636,7 +681,7 @@ impl PolicyClient {
         &mut self,
         port: PortOpener<H, P, RH>,
         obs: &[f32],
-        header: impl FnOnce(u64) -> H,
+        header: impl FnOnce(u64, u32) -> H,
         mut receive: impl FnMut(
             &PendingResponse<ipc::Service, [f32], H, P, RH>,
             u64,
@@ -668,7 +713,7 @@ impl PolicyClient {
         let mut req = port(conn, &self.node, names, obs_dim)?
             .loan_slice_uninit(obs.len())
             .map_err(ipc("loaning a request"))?;
-        *req.user_header_mut() = header(seq);
+        *req.user_header_mut() = header(seq, conn.flags());
         let pending = req
             .write_from_slice(obs)
             .send()

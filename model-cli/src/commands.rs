@@ -6,9 +6,10 @@ use std::time::{Instant, SystemTime};
 use anyhow::{Context, Result, bail};
 use srpo_model_format::import::{ImportOptions, model_from_state_dict, read_pth, read_state_dict};
 use srpo_model_format::{
-    FormatError, ModelFile, ModelInfo, VersionLock, default_file_name, hex_sha256, rfc3339_utc,
+    Activation, FormatError, ModelFile, ModelInfo, VersionLock, default_file_name, hex_sha256,
+    rfc3339_utc,
 };
-use srpo_policy::{Kernel, Policy};
+use srpo_policy::{Kernel, KernelChoice, Policy};
 
 pub fn inspect(path: &Path, json: bool) -> Result<()> {
     let limit = srpo_model_format::Limits::default().max_file_bytes;
@@ -121,22 +122,21 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
 }
 
 fn parse_obs(text: &str, want: usize) -> Result<Vec<f32>> {
-    let obs = srpo_wire::parse_observation(text).map_err(anyhow::Error::msg)?;
+    let obs = srpo_policy::observation::parse_observation(text).map_err(anyhow::Error::msg)?;
     if obs.len() != want {
         bail!("--obs has {} values, the model takes {want}", obs.len());
     }
     Ok(obs)
 }
 
-fn policy_for(m: &ModelFile, kernel: &str) -> Result<Policy> {
-    if kernel == "auto" {
-        return Ok(Policy::new(&m.policy));
+fn policy_for(m: &ModelFile, kernel: KernelChoice) -> Result<Policy> {
+    match kernel.kernel() {
+        None => Ok(Policy::new(&m.policy)),
+        Some(k) => Ok(Policy::with_kernel(&m.policy, k)?),
     }
-    let k = Kernel::from_name(kernel).with_context(|| format!("unknown kernel {kernel:?}"))?;
-    Ok(Policy::with_kernel(&m.policy, k)?)
 }
 
-pub fn act(path: &Path, obs: &str, json: bool, kernel: &str) -> Result<()> {
+pub fn act(path: &Path, obs: &str, json: bool, kernel: KernelChoice) -> Result<()> {
     let m = ModelFile::read(path)?;
     let obs = parse_obs(obs, m.policy.obs_dim())?;
     let policy = policy_for(&m, kernel)?;
@@ -171,11 +171,11 @@ pub struct ImportArgs {
     #[arg(long)]
     version: Option<u64>,
     /// Hidden-layer activation (SRPO: relu).
-    #[arg(long, default_value = "relu", value_parser = ["relu", "tanh", "mish", "identity"])]
-    activation: String,
+    #[arg(long, value_enum, default_value_t = Activation::Relu)]
+    activation: Activation,
     /// Output activation (SRPO: tanh).
-    #[arg(long, default_value = "tanh", value_parser = ["relu", "tanh", "mish", "identity"])]
-    output_activation: String,
+    #[arg(long, value_enum, default_value_t = Activation::Tanh)]
+    output_activation: Activation,
     /// Dataset name recorded in the file's provenance.
     #[arg(long)]
     dataset: Option<String>,
@@ -199,8 +199,8 @@ pub fn import(a: &ImportArgs) -> Result<()> {
             )),
             ..ModelInfo::default()
         },
-        activation: a.activation.parse().map_err(anyhow::Error::msg)?,
-        output_activation: a.output_activation.parse().map_err(anyhow::Error::msg)?,
+        activation: a.activation,
+        output_activation: a.output_activation,
     };
     let mut model = model_from_state_dict(&a.state_dict, sd, &opts)?;
     // every check a server makes, in memory, before DIR, its lock or a version number is

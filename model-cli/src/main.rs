@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use srpo_policy::KernelChoice;
 
 /// Inspect, run and import SRPO model files (safetensors + srpo metadata).
 ///
@@ -43,8 +44,8 @@ enum Command {
         #[arg(long)]
         json: bool,
         /// Forward kernel: auto picks the fastest this CPU supports.
-        #[arg(long, default_value = "auto", value_parser = ["auto", "avx512", "avx2", "portable"])]
-        kernel: String,
+        #[arg(long, value_enum, default_value_t = KernelChoice::Auto)]
+        kernel: KernelChoice,
     },
     /// Turn a PyTorch state_dict (.safetensors without srpo metadata, or .pth from
     /// `torch.save`) into a versioned model file in DIR, written atomically.
@@ -74,7 +75,7 @@ fn main() -> ExitCode {
             obs,
             json,
             kernel,
-        } => commands::act(&file, &obs, json, &kernel),
+        } => commands::act(&file, &obs, json, kernel),
         Command::Import(args) => commands::import(&args),
         Command::Kernels => commands::kernels(),
         Command::Demo { iterations } => commands::demo(iterations),

@@ -156,6 +156,21 @@ impl Activation {
     }
 }
 
+#[cfg(feature = "clap")]
+impl clap::ValueEnum for Activation {
+    fn value_variants<'a>() -> &'a [Self] {
+        &[
+            Activation::Relu,
+            Activation::Tanh,
+            Activation::Mish,
+            Activation::Identity,
+        ]
+    }
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.as_str()))
+    }
+}
+
 impl fmt::Display for Activation {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())

@@ -233,7 +233,7 @@ mod tests {
     use crate::reference;
 
     fn weights(dims: &[usize], seed: u64, act: Activation, norm: bool) -> PolicyWeights {
-        srpo_tests::random_policy_with(dims, &mut srpo_tests::Rng(seed), act, norm)
+        srpo_test_kit::random_policy_with(dims, &mut srpo_test_kit::Rng(seed), act, norm)
     }
 
     fn close(a: &[f32], b: &[f32]) -> Result<(), TestCaseError> {

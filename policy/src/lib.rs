@@ -12,8 +12,9 @@
 
 mod dirac;
 pub mod kernel;
+pub mod observation;
 pub mod reference;
 
 pub use dirac::{ActError, Policy, Scratch};
-pub use kernel::{Kernel, KernelUnavailable};
+pub use kernel::{Kernel, KernelChoice, KernelUnavailable};
 pub use srpo_model_format::PolicyWeights;

@@ -38,6 +38,15 @@ impl PolicyKind {
     }
 }
 
+impl clap::ValueEnum for PolicyKind {
+    fn value_variants<'a>() -> &'a [Self] {
+        &PolicyKind::ALL
+    }
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.name()))
+    }
+}
+
 /// How the server turns a model file into what it runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ActorConfig {

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{CommandFactory, FromArgMatches, Parser};
-use srpo_policy::Kernel;
+use srpo_policy::KernelChoice;
 use srpo_server::config_file::args_from_file;
 use srpo_server::{ActorConfig, Config, PolicyKind, StreamConfig, WaitMode};
 
@@ -63,9 +63,11 @@ struct Args {
     #[arg(long, env = "SRPO_SERVICE", default_value = "srpo/policy")]
     service: String,
     /// spin: busy-poll for the lowest latency (burns a core; give it a dedicated one).
-    /// block: sleep on iceoryx2 events, no CPU while idle.
-    #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
-    wait: String,
+    /// block: sleep until a client rings (a doorbell socket, or iceoryx2's event for clients
+    /// without one), no CPU while idle.
+    #[arg(long, value_enum, default_value_t = WaitMode::Block)]
+    #[serde(serialize_with = "choice")]
+    wait: WaitMode,
     /// Block mode: while requests arrive back to back (less than 4x this apart), keep polling
     /// this many µs after each before sleeping again, to catch the next one without a
     /// wake-up. Fixed-rate loops with larger gaps sleep at once. 0: never poll.
@@ -90,11 +92,13 @@ struct Args {
     #[arg(long)]
     log_json: bool,
     /// SRPO's forward kernel (auto: the fastest this CPU supports).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "avx512", "avx2", "portable"])]
-    kernel: String,
+    #[arg(long, value_enum, default_value_t = KernelChoice::Auto)]
+    #[serde(serialize_with = "choice")]
+    kernel: KernelChoice,
     /// What answers requests: srpo (the policy), or a diffusion sampler idql, sfbc, dql.
-    #[arg(long, default_value = "srpo", value_parser = ["srpo", "idql", "sfbc", "dql"])]
-    policy: String,
+    #[arg(long, value_enum, default_value_t = PolicyKind::Srpo)]
+    #[serde(serialize_with = "choice")]
+    policy: PolicyKind,
     /// Samplers: candidate actions per request (default: idql 64, sfbc 32, dql 50).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     candidates: Option<u32>,
@@ -110,8 +114,9 @@ struct Args {
     /// request: answer request-response clients (always on, with batched requests on
     /// SERVICE/batch). stream: also subscribe to observations on --obs-topic and publish each
     /// action on --action-topic, with the observation's source id and sequence number.
-    #[arg(long, default_value = "request", value_parser = ["request", "stream"])]
-    mode: String,
+    #[arg(long, value_enum, default_value_t = Mode::Request)]
+    #[serde(serialize_with = "choice")]
+    mode: Mode,
     /// Stream mode: the observation topic (default SERVICE/obs).
     #[arg(long)]
     obs_topic: Option<String>,
@@ -196,7 +201,7 @@ fn main() -> ExitCode {
     } else {
         builder.init();
     }
-    let stream = (args.mode == "stream").then(|| {
+    let stream = (args.mode == Mode::Stream).then(|| {
         let mut s = StreamConfig::for_service(&args.service);
         if let Some(t) = &args.obs_topic {
             s.obs_topic = t.clone();
@@ -211,7 +216,7 @@ fn main() -> ExitCode {
     });
     let config = Config {
         stream,
-        wait: WaitMode::from_name(&args.wait).unwrap_or(WaitMode::Block),
+        wait: args.wait,
         block_spin: Duration::from_micros(args.block_spin_us),
         pin_cpu: args.pin_cpu,
         max_clients: args.max_clients,
@@ -223,8 +228,8 @@ fn main() -> ExitCode {
         iox_root: args.iox_root,
         metrics_addr: args.metrics_addr,
         actor: ActorConfig {
-            kind: PolicyKind::from_name(&args.policy).unwrap_or(PolicyKind::Srpo),
-            kernel: Kernel::from_name(&args.kernel),
+            kind: args.policy,
+            kernel: args.kernel.kernel(),
             candidates: args.candidates.map(|n| n as usize),
             steps: args.steps.map(|n| n as usize),
             threads: args.sampler_threads as usize,
@@ -243,6 +248,23 @@ fn main() -> ExitCode {
 }
 
 /// `--check`: the model directory is there, and the effective settings, as a config file.
+/// What the server serves besides request-response.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Mode {
+    /// Request-response clients only (and batched requests).
+    Request,
+    /// Also the observation and action topics.
+    Stream,
+}
+
+/// Writes a command-line choice as its name, the form the flag and the config file take.
+fn choice<T: clap::ValueEnum, S: serde::Serializer>(v: &T, s: S) -> Result<S::Ok, S::Error> {
+    match v.to_possible_value() {
+        Some(p) => s.serialize_str(p.get_name()),
+        None => Err(serde::ser::Error::custom("a choice without a name")),
+    }
+}
+
 fn check(args: &Args, models: &std::path::Path) -> ExitCode {
     match std::fs::metadata(models) {
         Ok(m) if m.is_dir() => {}

@@ -11,9 +11,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use srpo_wire::{
     BatchHeader, BatchResponseHeader, ControlOp, ControlRequest, ControlResponse, ControlStatus,
-    MAX_ACT, MAX_BATCH, MAX_LISTED_VERSIONS, MAX_OBS, PROTOCOL_VERSION, PolicyResponse,
-    RequestHeader, ServerStatus, ServiceNames, Status, StatusRequest, VersionEntry, WaitMode,
-    iceoryx_config, policy_attributes,
+    Doorbell, DoorbellNames, FLAG_DOORBELL, MAX_ACT, MAX_BATCH, MAX_LISTED_VERSIONS, MAX_OBS,
+    PROTOCOL_VERSION, PolicyResponse, RequestHeader, RingError, Ringer, ServerStatus, ServiceNames,
+    Status, StatusRequest, VersionEntry, WaitMode, iceoryx_config, policy_attributes,
 };
 
 use crate::answer::{Request, answer, received};
@@ -41,12 +41,15 @@ fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
 const SPIN_CHECK_EVERY: u32 = 1024;
 /// Housekeeping period: status requests, stop flag, signals.
 const TICK: Duration = Duration::from_millis(10);
+/// Longest housekeeping period of a blocked server (status and control requests ring it).
+const IDLE_TICK: Duration = Duration::from_millis(100);
 /// Requests closer than this many polling windows count as back to back (block mode).
 const BACK_TO_BACK_FACTOR: u32 = 4;
 
 /// A computed answer: its status, how many values of `State::actions` it is, the version that
 /// computed it, when its request arrived.
 struct Computed {
+    seq: u64,
     status: Status,
     len: usize,
     version: u64,
@@ -71,6 +74,8 @@ struct State {
     status_server: StatusServer,
     wake_clients: Notifier<ipc::Service>,
     wake_clients_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    doorbells: DoorbellNames,
+    ringer: Ringer,
     last_cleanup: Instant,
     /// Time between the last two requests.
     request_gap: Duration,
@@ -79,83 +84,165 @@ struct State {
     stats_interval: Option<Duration>,
 }
 
-impl State {
-    /// Answers one policy request if one is waiting; returns whether it did.
-    fn serve_one(&mut self) -> bool {
-        let Some(active) = received(self.server.receive(), "a request") else {
-            return false;
+/// Who to wake once an answer is sent.
+#[derive(Clone, Copy)]
+enum Wake {
+    /// The client's doorbell ([`FLAG_DOORBELL`]).
+    Doorbell(u128),
+    /// The client's doorbell if it has one, else the broadcast event (batched requests carry
+    /// no flags).
+    DoorbellOrBroadcast(u128),
+    /// Every listener of `NAME/wake-clients` (clients that predate doorbells, Python).
+    Broadcast,
+}
+
+/// A request kind's server port: how its request reads and how its answer goes out. The one
+/// serve step, [`State::step`], runs every kind through the same checks, actor and counters.
+trait Endpoint {
+    type Active;
+    const KIND: RequestKind;
+    const WHAT: &'static str;
+    fn next_request(&self) -> Result<Option<Self::Active>, String>;
+    /// The request's fields, its observations and whom its answer wakes.
+    fn request(a: &Self::Active) -> (Request, &[f32], Wake);
+    /// Sends the answer (`values`: the actions, empty unless `c.status` is Ok); a failure
+    /// means the client died mid-request, so it is only logged.
+    fn respond(a: Self::Active, c: &Computed, values: &[f32], act_dim: usize);
+}
+
+impl Endpoint for PolicyServer {
+    type Active = iceoryx2::active_request::ActiveRequest<
+        ipc::Service,
+        [f32],
+        RequestHeader,
+        PolicyResponse,
+        (),
+    >;
+    const KIND: RequestKind = RequestKind::Single;
+    const WHAT: &'static str = "a request";
+    fn next_request(&self) -> Result<Option<Self::Active>, String> {
+        self.receive().map_err(|e| format!("{e:?}"))
+    }
+    fn request(a: &Self::Active) -> (Request, &[f32], Wake) {
+        let h = a.user_header();
+        let wake = if h.flags & FLAG_DOORBELL != 0 {
+            Wake::Doorbell(a.origin().value())
+        } else {
+            Wake::Broadcast
         };
-        let h = *active.user_header();
-        let request = Request {
+        let r = Request {
             protocol: h.protocol,
             count: 1,
             deadline_unix_ns: h.deadline_unix_ns,
             seq: h.seq,
         };
-        let c = self.compute(&request, active.payload());
+        (r, a.payload(), wake)
+    }
+    fn respond(a: Self::Active, c: &Computed, values: &[f32], _: usize) {
         let mut response = PolicyResponse {
-            seq: h.seq,
+            seq: c.seq,
             model_version: c.version,
             status: c.status as u32,
-            act_len: c.len as u32,
+            act_len: values.len() as u32,
             ..PolicyResponse::default()
         };
-        response.action[..c.len].copy_from_slice(&self.actions[..c.len]);
+        response.action[..values.len()].copy_from_slice(values);
         response.compute_ns = c.t0.elapsed().as_nanos() as u64;
-        // a failed send means the client died mid-request: its answer has nowhere to go
-        match active.loan_uninit() {
+        match a.loan_uninit() {
             Ok(r) => {
                 if let Err(e) = r.write_payload(response).send() {
-                    tracing::debug!(error = ?e, seq = h.seq, "response not delivered");
+                    tracing::debug!(error = ?e, seq = c.seq, "response not delivered");
                 }
             }
-            Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no response slot"),
+            Err(e) => tracing::debug!(error = ?e, seq = c.seq, "no response slot"),
         }
-        self.stats.record(
-            RequestKind::Single,
-            c.status,
-            1,
-            c.t0.elapsed().as_nanos() as u64,
-        );
-        true
     }
+}
 
-    /// Answers one batched request if one is waiting; returns whether it did.
-    fn serve_batch_one(&mut self) -> bool {
-        let Some(active) = received(self.batch_server.receive(), "a batched request") else {
-            return false;
-        };
-        let h = *active.user_header();
-        let request = Request {
+impl Endpoint for BatchServer {
+    type Active = iceoryx2::active_request::ActiveRequest<
+        ipc::Service,
+        [f32],
+        BatchHeader,
+        [f32],
+        BatchResponseHeader,
+    >;
+    const KIND: RequestKind = RequestKind::Batch;
+    const WHAT: &'static str = "a batched request";
+    fn next_request(&self) -> Result<Option<Self::Active>, String> {
+        self.receive().map_err(|e| format!("{e:?}"))
+    }
+    fn request(a: &Self::Active) -> (Request, &[f32], Wake) {
+        let h = a.user_header();
+        let r = Request {
             protocol: h.protocol,
             count: h.count as usize,
             deadline_unix_ns: h.deadline_unix_ns,
             seq: h.seq,
         };
-        let c = self.compute(&request, active.payload());
-        match active.loan_slice_uninit(c.len) {
+        (
+            r,
+            a.payload(),
+            Wake::DoorbellOrBroadcast(a.origin().value()),
+        )
+    }
+    fn respond(a: Self::Active, c: &Computed, values: &[f32], act_dim: usize) {
+        match a.loan_slice_uninit(values.len()) {
             Ok(r) => {
-                let mut r = r.write_from_slice(&self.actions[..c.len]);
+                let mut r = r.write_from_slice(values);
                 *r.user_header_mut() = BatchResponseHeader {
-                    seq: h.seq,
+                    seq: c.seq,
                     model_version: c.version,
                     compute_ns: c.t0.elapsed().as_nanos() as u64,
                     status: c.status as u32,
-                    count: (c.len / self.act_dim.max(1)) as u32,
+                    count: (values.len() / act_dim.max(1)) as u32,
                 };
                 if let Err(e) = r.send() {
-                    tracing::debug!(error = ?e, seq = h.seq, "batched response not delivered");
+                    tracing::debug!(error = ?e, seq = c.seq, "batched response not delivered");
                 }
             }
-            Err(e) => tracing::debug!(error = ?e, seq = h.seq, "no batched response slot"),
+            Err(e) => tracing::debug!(error = ?e, seq = c.seq, "no batched response slot"),
         }
+    }
+}
+
+impl State {
+    /// The serve step of every request kind: answers one request waiting on `port` if there
+    /// is one, wakes its client, and returns whether it did.
+    fn step<E: Endpoint>(&mut self, port: fn(&State) -> &E) -> bool {
+        let Some(active) = received(port(self).next_request(), E::WHAT) else {
+            return false;
+        };
+        let (request, obs, wake) = E::request(&active);
+        let c = self.compute(&request, obs);
+        E::respond(active, &c, &self.actions[..c.len], self.act_dim);
         self.stats.record(
-            RequestKind::Batch,
+            E::KIND,
             c.status,
             request.count,
             c.t0.elapsed().as_nanos() as u64,
         );
+        self.wake(wake);
         true
+    }
+
+    /// Wakes the client of an answer just sent.
+    fn wake(&self, wake: Wake) {
+        let addr = |id| self.doorbells.client(id).ok();
+        let rung = match wake {
+            Wake::Doorbell(id) | Wake::DoorbellOrBroadcast(id) => {
+                addr(id).map(|a| self.ringer.ring(&a))
+            }
+            Wake::Broadcast => None,
+        };
+        match (wake, rung) {
+            (Wake::Doorbell(_), Some(Ok(()) | Err(RingError::NoDoorbell))) => {}
+            (Wake::DoorbellOrBroadcast(_), Some(Ok(()))) => {}
+            (Wake::Doorbell(_), _) => {
+                tracing::debug!(result = ?rung, "ringing a client's doorbell failed");
+            }
+            _ => self.notify_clients(),
+        }
     }
 
     /// What every request kind's step shares before it answers its own way: the arrival (for
@@ -182,6 +269,7 @@ impl State {
             self.answered_version = served.version;
         }
         Computed {
+            seq: request.seq,
             status,
             len,
             version: served.version,
@@ -196,16 +284,14 @@ impl State {
         self.last_request = t;
     }
 
-    /// Drains the policy, batch and stream queues; wakes blocking clients after each answer.
+    /// Drains the policy, batch and stream queues.
     fn serve_all(&mut self) -> usize {
         let mut n = 0;
-        while self.serve_one() {
+        while self.step(|s| &s.server) {
             n += 1;
-            self.notify_clients();
         }
-        while self.serve_batch_one() {
+        while self.step(|s| &s.batch_server) {
             n += 1;
-            self.notify_clients();
         }
         if let Some(stream) = &mut self.stream {
             let samples = stream.serve_all(&self.registry, &mut self.stats);
@@ -325,14 +411,24 @@ impl State {
         if let Some(stream) = &mut self.stream {
             stream.replay_for_new_subscribers();
         }
+        let before = self.policy_service.dynamic_config().number_of_clients();
         if self.last_cleanup.elapsed() >= self.cleanup_interval {
             let state = node.try_cleanup_dead_nodes();
-            if state.cleanups > 0 || state.failed_cleanups > 0 {
+            let after = self.policy_service.dynamic_config().number_of_clients();
+            // a node that died inside another's cleanup stays listed as dead however often it
+            // is cleaned (docs/RELIABILITY.md): say so only when slots came back
+            if after < before {
                 tracing::info!(
                     cleaned = state.cleanups,
                     failed = state.failed_cleanups,
-                    clients = self.policy_service.dynamic_config().number_of_clients(),
+                    clients = after,
                     "removed dead nodes"
+                );
+            } else if state.cleanups > 0 || state.failed_cleanups > 0 {
+                tracing::debug!(
+                    cleaned = state.cleanups,
+                    failed = state.failed_cleanups,
+                    "dead nodes cleaned again"
                 );
             }
             self.last_cleanup = Instant::now();
@@ -508,6 +604,8 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         status_server,
         wake_clients,
         wake_clients_service,
+        doorbells: DoorbellNames::new(&iox, &config.service),
+        ringer: Ringer::new().map_err(|e| ServeError::Ipc(format!("creating the ringer: {e}")))?,
         last_cleanup: Instant::now(),
         request_gap: Duration::MAX,
         last_request: Instant::now(),
@@ -594,6 +692,15 @@ fn spin_loop(
     }
 }
 
+/// How one waitset's life ended.
+enum BlockExit {
+    Stopped,
+    /// The doorbell became free (a replaced server exited): wait on it too from now on.
+    Bound(Doorbell),
+}
+
+/// Block mode: sleeps on the doorbell (clients ring it after each request), on iceoryx2's
+/// wake-server event (clients without doorbells, stream publishers) and a housekeeping tick.
 fn block_loop(
     node: &Node<ipc::Service>,
     s: &mut State,
@@ -601,24 +708,74 @@ fn block_loop(
     spin: Duration,
     stop: &AtomicBool,
 ) -> Result<(), ServeError> {
+    let addr = s
+        .doorbells
+        .server()
+        .map_err(|e| ServeError::Ipc(format!("the doorbell's name: {e}")))?;
+    let mut bell = match bind_doorbell(&addr) {
+        Ok(b) => Some(b),
+        Err(e) => {
+            tracing::info!(
+                error = %e,
+                "the doorbell is taken (a server being replaced?); clients wake this one through iceoryx2 events until it is free"
+            );
+            None
+        }
+    };
+    loop {
+        match wait_loop(node, s, listeners, bell.as_ref(), &addr, spin, stop)? {
+            BlockExit::Stopped => return Ok(()),
+            BlockExit::Bound(b) => {
+                tracing::info!("bound the doorbell");
+                bell = Some(b);
+            }
+        }
+    }
+}
+
+fn bind_doorbell(addr: &std::os::unix::net::SocketAddr) -> std::io::Result<Doorbell> {
+    Doorbell::bind(addr)?.for_waitset()
+}
+
+fn wait_loop(
+    node: &Node<ipc::Service>,
+    s: &mut State,
+    listeners: &[&Listener<ipc::Service>],
+    bell: Option<&Doorbell>,
+    addr: &std::os::unix::net::SocketAddr,
+    spin: Duration,
+    stop: &AtomicBool,
+) -> Result<BlockExit, ServeError> {
     let waitset = WaitSetBuilder::new()
         .create::<ipc::Service>()
         .map_err(ipc("creating the waitset"))?;
-    // requests and stream samples wake the same way: any of these listeners
     let wakes = listeners
         .iter()
         .map(|l| waitset.attach_notification(*l))
         .collect::<Result<Vec<_>, _>>()
         .map_err(ipc("attaching the listeners"))?;
+    let rung = bell
+        .map(|b| waitset.attach_notification(b))
+        .transpose()
+        .map_err(ipc("attaching the doorbell"))?;
+    // asleep, the server wakes only for housekeeping (dead-client cleanup, stats): no more
+    // often than the cleanup needs, at most every IDLE_TICK
     let tick = waitset
-        .attach_interval(TICK)
+        .attach_interval(s.cleanup_interval.clamp(TICK, IDLE_TICK))
         .map_err(ipc("attaching the interval"))?;
+    let mut bound = None;
     loop {
         let result = waitset
             .wait_and_process_once(|id| {
-                if wakes.iter().any(|w| id.has_event_from(w)) {
-                    // consume the wake-ups before draining, so none is lost
-                    for l in listeners {
+                let by_bell = rung.as_ref().is_some_and(|g| id.has_event_from(g));
+                let by_event = wakes.iter().position(|w| id.has_event_from(w));
+                if by_bell || by_event.is_some() {
+                    // consume the wake-up before draining, so none is lost; only the one
+                    // that fired (each look at an empty listener is a syscall)
+                    if let (true, Some(b)) = (by_bell, bell) {
+                        let _ = b.take();
+                    }
+                    if let Some(l) = by_event.and_then(|i| listeners.get(i)) {
                         let _ = l.try_wait(|_| {});
                     }
                     s.serve_all();
@@ -641,13 +798,27 @@ fn block_loop(
                 } else if id.has_event_from(&tick) {
                     s.serve_all();
                     s.housekeeping(node);
+                    if bell.is_none() {
+                        bound = bind_doorbell(addr).ok();
+                        if bound.is_some() {
+                            return CallbackProgression::Stop;
+                        }
+                    }
                 }
                 CallbackProgression::Continue
             })
             .map_err(ipc("waiting"))?;
+        if let Some(b) = bound.take() {
+            return Ok(BlockExit::Bound(b));
+        }
         match result {
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => return Ok(()),
-            _ if stop.load(Ordering::Relaxed) => return Ok(()),
+            WaitSetRunResult::TerminationRequest => return Ok(BlockExit::Stopped),
+            // any signal interrupts the wait (a debugger attaching, SIGCONT after a stop):
+            // only SIGINT and SIGTERM stop the server, and node.wait tells those
+            WaitSetRunResult::Interrupt if node.wait(Duration::ZERO).is_err() => {
+                return Ok(BlockExit::Stopped);
+            }
+            _ if stop.load(Ordering::Relaxed) => return Ok(BlockExit::Stopped),
             _ => {}
         }
     }

@@ -82,7 +82,7 @@ fn killed_clients_servers_and_trainers_lose_nothing() {
     let r = torture(&[
         "faults",
         "--client-kills",
-        "8",
+        "30",
         "--server-restarts",
         "3",
         "--trainer-kills",
@@ -91,18 +91,27 @@ fn killed_clients_servers_and_trainers_lose_nothing() {
         "1",
     ]);
     assert_eq!(u(&r, "lost"), 0);
+    // every killed client's slot back, whatever the instant of the kill (half of them within
+    // the first 40 ms: start-up and connect)
     assert_eq!(u(&r, "clients_registered_after"), u(&r, "clients_alive"));
+    assert_eq!(
+        u(&r, "killed_before_connected") + u(&r, "killed_after_connected"),
+        30
+    );
     assert_eq!(u(&r, "broken_visible_files"), 0);
     assert_eq!(u(&r, "server_rejected_files"), 0);
     assert_eq!(r["recovery_ms"].as_array().map(Vec::len), Some(3));
     assert_eq!(r["newest_served_after_trainer_kills"], true);
     assert_eq!(r["served_while_dir_gone"], true);
-    // the killed servers' shared memory does not pile up
+    // the killed servers' shared memory does not pile up: a leak per restart would add two
+    // files between the first and the third; one file may be a client port caught half
+    // cleaned (a client killed inside another's cleanup, docs/RELIABILITY.md; seen once in CI)
     let after: Vec<u64> = r["shm_files_after_restart"]
         .as_array()
         .map(|a| a.iter().filter_map(|v| v.as_u64()).collect())
         .unwrap_or_default();
-    assert!(after.last() <= after.first(), "{after:?}");
+    assert_eq!(after.len(), 3, "{after:?}");
+    assert!(after[2] <= after[0] + 1, "{after:?}");
     for g in r["good"].as_array().unwrap_or(&Vec::new()) {
         assert!(u(g, "wrong") == 0 && u(g, "outages") >= 1, "{g}");
     }

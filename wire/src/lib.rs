@@ -22,7 +22,9 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use iceoryx2::prelude::*;
 
+pub mod doorbell;
 pub mod stream;
+pub use doorbell::{Doorbell, DoorbellNames, RingError, Ringer};
 pub use stream::{
     ACTION_REPLAY, ActionHeader, BatchHeader, BatchResponseHeader, MAX_BATCH, ObservationHeader,
     StreamNames,
@@ -45,6 +47,10 @@ pub mod attr {
     pub const PROTOCOL: &str = "srpo.protocol";
 }
 
+/// [`RequestHeader::flags`] bit: the client sleeps on its doorbell ([`doorbell`]) for this
+/// answer; ring it after sending. Servers that predate doorbells ignore it (reserved bits).
+pub const FLAG_DOORBELL: u32 = 1;
+
 /// Request user header; the observation follows as the `[f32]` payload.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[type_name("srpo.RequestHeader.v1")]
@@ -52,7 +58,7 @@ pub mod attr {
 pub struct RequestHeader {
     /// Must be [`PROTOCOL_VERSION`].
     pub protocol: u32,
-    /// Reserved, zero.
+    /// [`FLAG_DOORBELL`] or zero; other bits are reserved, zero.
     pub flags: u32,
     /// Client-chosen sequence number, echoed in the response.
     pub seq: u64,
@@ -386,6 +392,16 @@ impl WaitMode {
     }
 }
 
+#[cfg(feature = "clap")]
+impl clap::ValueEnum for WaitMode {
+    fn value_variants<'a>() -> &'a [Self] {
+        &[WaitMode::Spin, WaitMode::Block]
+    }
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.name()))
+    }
+}
+
 /// The iceoryx2 service names of a server called `base`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceNames {
@@ -466,28 +482,6 @@ pub fn policy_attributes(obs_dim: usize, act_dim: usize) -> Result<AttributeVeri
     Ok(v)
 }
 
-/// Parses an observation written as comma-separated numbers (`0.1,-0.2,3e-2`), the form the
-/// command-line tools take; NaN and infinity are refused, naming the position.
-pub fn parse_observation(text: &str) -> Result<Vec<f32>, String> {
-    text.split(',')
-        .enumerate()
-        .map(|(i, s)| {
-            let v: f32 = s
-                .trim()
-                .parse()
-                .map_err(|e| format!("--obs value {} ({s:?}) is not a number: {e}", i + 1))?;
-            if v.is_finite() {
-                Ok(v)
-            } else {
-                Err(format!(
-                    "--obs value {} is {v}; observations must be finite",
-                    i + 1
-                ))
-            }
-        })
-        .collect()
-}
-
 /// Now, in ns since the Unix epoch (the clock of [`RequestHeader::deadline_unix_ns`]).
 pub fn unix_now_ns() -> u64 {
     SystemTime::now()
@@ -559,14 +553,6 @@ mod tests {
         );
         assert_eq!(size_of::<VersionEntry>(), 16);
         assert_eq!(size_of::<ControlResponse>(), 40 + 16 * MAX_LISTED_VERSIONS);
-    }
-
-    #[test]
-    fn observations_parse_or_name_the_bad_value() {
-        assert_eq!(parse_observation("0.5, -1,2e-1"), Ok(vec![0.5, -1.0, 0.2]));
-        assert!(parse_observation("1,x").is_err_and(|e| e.contains("value 2")));
-        assert!(parse_observation("1,nan").is_err_and(|e| e.contains("finite")));
-        assert!(parse_observation("").is_err());
     }
 
     #[test]

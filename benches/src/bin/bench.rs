@@ -30,8 +30,8 @@ use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
 use srpo_policy::Policy;
 use srpo_server::actor::{Actor, ActorConfig, PolicyKind};
 use srpo_wire::{
-    MAX_ACT, PROTOCOL_VERSION, PolicyResponse, RequestHeader, ServiceNames, iceoryx_config,
-    policy_attributes,
+    Doorbell, DoorbellNames, FLAG_DOORBELL, MAX_ACT, PROTOCOL_VERSION, PolicyResponse,
+    RequestHeader, Ringer, ServiceNames, iceoryx_config, policy_attributes,
 };
 
 /// SRPO vs diffusion-sampling baselines, in-process and through the server, plus transports.
@@ -87,6 +87,12 @@ struct Cli {
     /// Sleep this many µs between requests (1000 = a 1 kHz control loop; 0 = back to back).
     #[arg(long, default_value_t = 0)]
     gap_us: u64,
+    /// Also measure SRPO in block mode with this many clients at once (threads of this
+    /// process, each its own connection, each sending its requests --gap-us apart), once with
+    /// doorbell wake-ups and once with iceoryx2's broadcast event; the rows give every
+    /// request's latency. 0: no such rows.
+    #[arg(long, default_value_t = 0)]
+    clients: usize,
     /// Stop starting new measurements after this many seconds.
     #[arg(long, default_value_t = 100)]
     max_seconds: u64,
@@ -295,16 +301,20 @@ fn serve_echo_iox(
         .map_err(|x| e(&x))?;
     // the server port last, so a client that sees it finds the events too
     let server = svc.server_builder().create().map_err(|x| e(&x))?;
-    let listener = match wait {
-        "block" => Some(wake_server.listener_builder().create().map_err(|x| e(&x))?),
-        _ => None,
+    // block mode: sleep on the doorbell, as srpo-server does; the listener only tells
+    // clients that this server blocks (they ring when the wake-server event has one)
+    let (listener, bell) = match wait {
+        "block" => {
+            let doorbells = DoorbellNames::new(&config, &names.policy);
+            let bell = Doorbell::bind(&doorbells.server()?)?;
+            let l = wake_server.listener_builder().create().map_err(|x| e(&x))?;
+            (Some(l), Some((bell, doorbells, Ringer::new()?)))
+        }
+        _ => (None, None),
     };
     loop {
-        // a wait interrupted by SIGTERM is the orchestrator stopping us
-        if let Some(l) = &listener
-            && l.timed_wait(|_| {}, Duration::from_millis(100)).is_err()
-        {
-            return Ok(());
+        if let Some((bell, _, _)) = &bell {
+            bell.wait(Duration::from_millis(100))?;
         }
         while let Some(active) = server.receive().map_err(|x| e(&x))? {
             let t0 = Instant::now();
@@ -318,9 +328,17 @@ fn serve_echo_iox(
                 *a = *v;
             }
             r.compute_ns = t0.elapsed().as_nanos() as u64;
+            let origin = active.origin().value();
+            let rings = active.user_header().flags & FLAG_DOORBELL != 0;
             active.send_copy(r).map_err(|x| e(&x))?;
-            if wake_clients.dynamic_config().number_of_listeners() > 0 {
-                let _ = notifier.notify();
+            match &bell {
+                Some((_, doorbells, ringer)) if rings => {
+                    let _ = ringer.ring(&doorbells.client(origin)?);
+                }
+                _ if wake_clients.dynamic_config().number_of_listeners() > 0 => {
+                    let _ = notifier.notify();
+                }
+                _ => {}
             }
         }
         if listener.is_none() {
@@ -339,6 +357,8 @@ enum Transport {
     InProcess,
     IoxSpin,
     IoxBlock,
+    /// Block mode waking through iceoryx2's broadcast event instead of the doorbell.
+    IoxBlockEvent,
     Uds,
     Tcp,
     /// Publish an observation, receive the action (`srpo-server --mode stream`).
@@ -355,6 +375,7 @@ impl Transport {
             Transport::InProcess => "in-process",
             Transport::IoxSpin => "iceoryx2 spin",
             Transport::IoxBlock => "iceoryx2 block",
+            Transport::IoxBlockEvent => "iceoryx2 block, iceoryx2 event wake-ups, no spin",
             Transport::Uds => "UDS blocking",
             Transport::Tcp => "TCP loopback blocking",
             Transport::StreamSpin => "iceoryx2 stream spin",
@@ -377,6 +398,8 @@ struct Variant {
     threads: usize,
     /// Observations per request (or stream sample).
     batch: usize,
+    /// Clients sending at once (threads of the benchmark, each its own connection).
+    clients: usize,
 }
 
 impl Variant {
@@ -397,12 +420,14 @@ impl Variant {
     }
 
     fn label(&self, cli: &Cli) -> String {
-        let base = self.base_label(cli);
+        let mut label = self.base_label(cli);
         if self.batch > 1 {
-            format!("{base}, batch of {}", self.batch)
-        } else {
-            base
+            label = format!("{label}, batch of {}", self.batch);
         }
+        if self.clients > 1 {
+            label = format!("{label}, {} clients", self.clients);
+        }
+        label
     }
 
     fn base_label(&self, cli: &Cli) -> String {
@@ -427,7 +452,9 @@ impl Variant {
                     cli.client_block_spin_us
                 )
             }
-            (Transport::IoxBlock, Some(PolicyKind::Srpo)) => "iceoryx2 block, no spin".into(),
+            (Transport::IoxBlock, Some(PolicyKind::Srpo)) => {
+                "iceoryx2 block, doorbell wake-ups, no spin".into()
+            }
             (Transport::StreamBlock, Some(PolicyKind::Srpo)) => {
                 "iceoryx2 stream block, no spin".into()
             }
@@ -504,6 +531,7 @@ impl Ctx {
             0
         };
         cmd.args(["--block-spin-us", &spin.to_string()]);
+        cmd.args(["--max-clients", &(v.clients + 8).max(32).to_string()]);
         if self.pin {
             cmd.args(["--pin-cpu", "1"]);
         }
@@ -578,6 +606,7 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
         adaptive,
         threads,
         batch: 1,
+        clients: 1,
     };
     let batches = cli
         .batches
@@ -598,6 +627,15 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
             out.push(v(kind, Transport::IoxSpin, false, 1));
             out.push(v(kind, Transport::IoxBlock, true, 1));
             out.push(v(kind, Transport::IoxBlock, false, 1));
+            out.push(v(kind, Transport::IoxBlockEvent, false, 1));
+            if cli.clients > 1 {
+                for t in [Transport::IoxBlock, Transport::IoxBlockEvent] {
+                    out.push(Variant {
+                        clients: cli.clients,
+                        ..v(kind, t, false, 1)
+                    });
+                }
+            }
             if cpp {
                 out.push(v(kind, Transport::CppSpin, false, 1));
                 out.push(v(kind, Transport::CppBlock, true, 1));
@@ -645,6 +683,7 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
                 adaptive: false,
                 threads: 1,
                 batch: 1,
+                clients: 1,
             });
         }
     }
@@ -908,7 +947,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
     let mut hist = new_hist();
     match v.transport {
         Transport::InProcess => unreachable!("handled above"),
-        Transport::IoxSpin | Transport::IoxBlock => {
+        Transport::IoxSpin | Transport::IoxBlock | Transport::IoxBlockEvent => {
             let mut cmd;
             if let Some(kind) = v.policy {
                 cmd = ctx.policy_server(v, kind, &service, &root, wait, cli);
@@ -939,8 +978,12 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
             } else {
                 WaitMode::Block
             };
-            let opts = ctx.client_options(&root, mode, block_spin);
-            let result = (|| -> Result<()> {
+            let opts = ClientOptions {
+                doorbell: v.transport != Transport::IoxBlockEvent,
+                ..ctx.client_options(&root, mode, block_spin)
+            };
+            // one client's run: warm up, then n requests `gap` apart
+            let run = |hist: &mut Histogram<u64>| -> Result<()> {
                 let mut c = PolicyClient::connect(&service, &opts)?;
                 let mut out = vec![0f32; MAX_ACT * v.batch];
                 let mut once = |c: &mut PolicyClient| -> Result<()> {
@@ -963,7 +1006,28 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                     hist.saturating_record(t.elapsed().as_nanos() as u64);
                 }
                 Ok(())
-            })();
+            };
+            let result = if v.clients > 1 {
+                std::thread::scope(|s| -> Result<()> {
+                    let threads: Vec<_> = (0..v.clients)
+                        .map(|_| {
+                            s.spawn(|| {
+                                let mut h = new_hist();
+                                run(&mut h).map(|()| h)
+                            })
+                        })
+                        .collect();
+                    for t in threads {
+                        let h = t
+                            .join()
+                            .map_err(|_| anyhow!("a client thread panicked"))??;
+                        hist.add(&h)?;
+                    }
+                    Ok(())
+                })
+            } else {
+                run(&mut hist)
+            };
             stop(child);
             result?;
         }
@@ -1204,7 +1268,7 @@ fn report(rows: &[Row], quality: &[Quality], cli: &Cli, model: &ModelFile) -> Re
         ));
         json.push(serde_json::json!({
             "policy": v.policy_name(), "path": v.path(), "transport": label, "obs": v.obs,
-            "threads": v.threads, "batch": v.batch,
+            "threads": v.threads, "batch": v.batch, "clients": v.clients,
             "p50_us_per_obs": us(&r.hist, 0.5) / v.batch as f64,
             "p50_us": us(&r.hist, 0.5), "p99_us": us(&r.hist, 0.99), "p999_us": us(&r.hist, 0.999),
             "n": r.hist.len(),

@@ -25,8 +25,8 @@ struct Cli {
     #[arg(long, default_value_t = 100)]
     interval_ms: u64,
     /// The server's wait mode.
-    #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
-    wait: String,
+    #[arg(long, value_enum, default_value_t = WaitMode::Block)]
+    wait: WaitMode,
     /// The server's --poll-ms (inotify does the work; this is the fallback).
     #[arg(long, default_value_t = 500)]
     poll_ms: u64,
@@ -71,7 +71,7 @@ fn main() -> Result<()> {
             "--service",
             "swap",
             "--wait",
-            &cli.wait,
+            cli.wait.name(),
             "--stats-secs",
             "0",
         ])
@@ -137,7 +137,7 @@ fn main() -> Result<()> {
     println!(
         "{} swaps (server --wait {}): rename -> first answer on the new version: p50 {:.2} ms, p90 {:.2} ms, max {:.2} ms",
         lat_ms.len(),
-        cli.wait,
+        cli.wait.name(),
         q(0.5),
         q(0.9),
         q(1.0)

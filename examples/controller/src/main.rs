@@ -24,8 +24,8 @@ struct Args {
     #[arg(long, default_value_t = 3000)]
     ticks: u64,
     /// spin or block while waiting for each action.
-    #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
-    wait: String,
+    #[arg(long, value_enum, default_value_t = WaitMode::Block)]
+    wait: WaitMode,
     /// iceoryx2 domain of the server.
     #[arg(long)]
     domain: Option<String>,
@@ -38,7 +38,7 @@ fn main() -> Result<()> {
     let args = Args::parse();
     let period = Duration::from_secs_f64(1.0 / f64::from(args.rate_hz.max(1)));
     let opts = ClientOptions {
-        wait: WaitMode::from_name(&args.wait).unwrap_or(WaitMode::Block),
+        wait: args.wait,
         timeout: period.max(Duration::from_millis(1)) * 4,
         domain: args.domain,
         iox_root: args.iox_root,
@@ -49,12 +49,16 @@ fn main() -> Result<()> {
     let (obs_dim, act_dim) = (client.obs_dim(), client.act_dim());
     println!(
         "controller: {} Hz, {} ticks, obs {obs_dim}, act {act_dim}, wait {}",
-        args.rate_hz, args.ticks, args.wait
+        args.rate_hz,
+        args.ticks,
+        args.wait.name()
     );
     // a toy plant: the state decays and is pushed by the action
     let mut state: Vec<f32> = (0..obs_dim).map(|i| (i as f32 * 0.37).sin()).collect();
     let mut action = vec![0.0f32; act_dim];
     let mut latency = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
+    // the server's share of it: receive to send, as the answer reports
+    let mut server = latency.clone();
     let (mut overruns, mut failures, mut late) = (0u64, 0u64, 0u64);
     let mut versions = std::collections::BTreeSet::new();
     let start = Instant::now();
@@ -65,6 +69,7 @@ fn main() -> Result<()> {
         match client.act_with_deadline(&state, deadline, &mut action) {
             Ok(answer) => {
                 latency.saturating_record(t.elapsed().as_nanos() as u64);
+                server.saturating_record(answer.server_ns);
                 versions.insert(answer.model_version);
             }
             // the tick itself started too late (the OS woke us late): the action is stale
@@ -85,12 +90,14 @@ fn main() -> Result<()> {
     }
     let us = |q: f64| latency.value_at_quantile(q) as f64 / 1e3;
     println!(
-        "action latency: p50 {:.2} µs  p99 {:.2} µs  p99.9 {:.2} µs  max {:.2} µs over {} actions",
+        "action latency: p50 {:.2} µs  p99 {:.2} µs  p99.9 {:.2} µs  max {:.2} µs over {} actions; of which in the server: p50 {:.2} µs  p99 {:.2} µs",
         us(0.5),
         us(0.99),
         us(0.999),
         latency.max() as f64 / 1e3,
-        latency.len()
+        latency.len(),
+        server.value_at_quantile(0.5) as f64 / 1e3,
+        server.value_at_quantile(0.99) as f64 / 1e3,
     );
     println!(
         "ticks overrun: {overruns}, deadline expired before serving: {late}, failed requests: {failures}, model versions: {versions:?}, wall {:.2} s",

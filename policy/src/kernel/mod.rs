@@ -111,6 +111,51 @@ impl fmt::Display for Kernel {
     }
 }
 
+/// A kernel as a user picks it: `auto` (the fastest this CPU runs) or one by name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelChoice {
+    /// [`Kernel::best`].
+    Auto,
+    /// This kernel (refused where the CPU lacks it).
+    Named(Kernel),
+}
+
+impl KernelChoice {
+    /// Every choice, `auto` first.
+    pub const ALL: [KernelChoice; 4] = [
+        KernelChoice::Auto,
+        KernelChoice::Named(Kernel::ALL[0]),
+        KernelChoice::Named(Kernel::ALL[1]),
+        KernelChoice::Named(Kernel::ALL[2]),
+    ];
+
+    /// `auto` or the kernel's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelChoice::Auto => "auto",
+            KernelChoice::Named(k) => k.name(),
+        }
+    }
+
+    /// The named kernel; `None` for `auto`.
+    pub fn kernel(self) -> Option<Kernel> {
+        match self {
+            KernelChoice::Auto => None,
+            KernelChoice::Named(k) => Some(k),
+        }
+    }
+}
+
+#[cfg(feature = "clap")]
+impl clap::ValueEnum for KernelChoice {
+    fn value_variants<'a>() -> &'a [Self] {
+        &KernelChoice::ALL
+    }
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.name()))
+    }
+}
+
 /// One output tile: `nv` vectors starting at output `out0`, its weights `[in][nv·lanes]` at
 /// `w_off` in the layer's buffer.
 #[derive(Debug, Clone, Copy)]

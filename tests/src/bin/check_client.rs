@@ -97,6 +97,9 @@ impl Models {
     }
 }
 
+/// What the client prints once connected.
+const CONNECTED: &str = "check_client: connected";
+
 fn main() -> std::process::ExitCode {
     let a = match parse() {
         Ok(a) => a,
@@ -135,6 +138,9 @@ fn main() -> std::process::ExitCode {
         iox_root: a.root.clone().map(Into::into),
         ..ClientOptions::default()
     };
+    // IOX2_LOG_LEVEL=Debug shows what iceoryx2 did (the fault scenario keeps killed clients'
+    // logs)
+    iceoryx2::prelude::set_log_level_from_env_or_default();
     let mut client = match PolicyClient::connect(&a.service, &opts) {
         Ok(c) => c,
         Err(e) => {
@@ -142,6 +148,8 @@ fn main() -> std::process::ExitCode {
             return std::process::ExitCode::FAILURE;
         }
     };
+    // the fault scenario tells a client killed before this line from one killed after it
+    eprintln!("{CONNECTED}");
     let mut rng = Rng(a.seed);
     let (mut ok, mut wrong, mut errors, mut retried) = (0u64, 0u64, 0u64, 0u64);
     let mut versions = BTreeSet::new();

@@ -30,8 +30,8 @@ struct Args {
     #[arg(long, default_value_t = 5.0)]
     idle_s: f64,
     /// spin or block while waiting.
-    #[arg(long, default_value = "block", value_parser = ["spin", "block"])]
-    wait: String,
+    #[arg(long, value_enum, default_value_t = WaitMode::Block)]
+    wait: WaitMode,
     /// iceoryx2 domain of the server.
     #[arg(long)]
     domain: Option<String>,
@@ -43,7 +43,7 @@ struct Args {
 fn main() -> Result<()> {
     let args = Args::parse();
     let opts = ClientOptions {
-        wait: WaitMode::from_name(&args.wait).unwrap_or(WaitMode::Block),
+        wait: args.wait,
         timeout: Duration::from_millis(100),
         domain: args.domain.clone(),
         iox_root: args.iox_root.clone(),

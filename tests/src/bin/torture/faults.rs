@@ -32,6 +32,17 @@ pub struct FaultPlan {
 pub struct FaultReport {
     /// Client processes killed.
     pub client_kills: u32,
+    /// Of which killed before they printed that they connected (in process start-up or
+    /// inside `connect`, iceoryx2's node and port creation).
+    pub killed_before_connected: u32,
+    /// Of which killed while sending requests.
+    pub killed_after_connected: u32,
+    /// The domain's iceoryx2 nodes that were not alive once the wait for the cleanup ended
+    /// (`dead`, `inaccessible` or `undefined`, with their id). Reported, not a failure: a
+    /// client killed while its own start-up cleaned another dead node leaves that node's
+    /// directory half removed, which iceoryx2 0.10 then lists as dead for good (its slots are
+    /// back; docs/RELIABILITY.md).
+    pub leftover_nodes: Vec<String>,
     /// Clients still registered after the server's dead-node cleanup (only the living: the
     /// good clients and the observer); must equal `clients_alive`.
     pub clients_registered_after: u64,
@@ -76,6 +87,29 @@ pub struct FaultReport {
     pub lost: u64,
     /// Whether the scenario passed.
     pub pass: bool,
+}
+
+/// The domain's nodes that are not alive, as `state id`.
+fn not_alive_nodes(rig: &Rig) -> Vec<String> {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let Ok(config) = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root())) else {
+        return vec!["no iceoryx2 config for the domain".into()];
+    };
+    let mut out = Vec::new();
+    let listed = Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => {}
+            NodeState::Dead(v) => out.push(format!("dead {}", v.id())),
+            NodeState::Inaccessible(id) => out.push(format!("inaccessible {id}")),
+            NodeState::Undefined(id) => out.push(format!("undefined {id}")),
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        out.push(format!("listing failed: {e:?}"));
+    }
+    out
 }
 
 fn status_version(c: &mut PolicyClient) -> Option<u64> {
@@ -170,14 +204,24 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
 
     eprintln!("faults: {} client kills", plan.client_kills);
     for i in 0..plan.client_kills {
-        let mut doomed = rig.doomed_client(1000 + u64::from(i));
+        let id = 1000 + u64::from(i);
+        let mut doomed = rig.doomed_client(id);
+        // every other kill within the first 40 ms: process start-up and connect (node, port
+        // and doorbell creation), where a kill leaves half-made resources if any instant does
+        let latest = if i % 2 == 0 { 40 } else { 400 };
         std::thread::sleep(between(
             &mut rng,
             Duration::ZERO,
-            Duration::from_millis(400),
+            Duration::from_millis(latest),
         ));
         doomed.kill9();
         r.client_kills += 1;
+        let log = std::fs::read_to_string(rig.doomed_log(id)).unwrap_or_default();
+        if log.contains("check_client: connected") {
+            r.killed_after_connected += 1;
+        } else {
+            r.killed_before_connected += 1;
+        }
     }
     let mut prober = rig.observer_with_timeout(Duration::from_millis(5))?;
     let alive = 4; // two good clients, the observer and the prober
@@ -186,6 +230,7 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
     });
     r.clients_alive = alive;
     r.clients_registered_after = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
+    r.leftover_nodes = not_alive_nodes(rig);
     r.client_cleanup_ms = cleaned.map_or(f64::INFINITY, |d| d.as_secs_f64() * 1e3);
 
     eprintln!("faults: {} server restarts", plan.server_restarts);

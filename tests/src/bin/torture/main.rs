@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use serde::Serialize;
+use srpo_client::WaitMode;
 
 /// Attack a real srpo-server: hostile wire clients, kill -9 faults, a soak under load.
 ///
@@ -32,8 +33,8 @@ struct Args {
     #[arg(long, default_value = "torture-report", global = true)]
     out: PathBuf,
     /// Server wait mode.
-    #[arg(long, default_value = "block", value_parser = ["spin", "block"], global = true)]
-    wait: String,
+    #[arg(long, value_enum, default_value_t = WaitMode::Block, global = true)]
+    wait: WaitMode,
     /// Also print the report as JSON on stdout.
     #[arg(long, global = true)]
     json: bool,
@@ -139,7 +140,7 @@ fn run(args: &Args) -> Result<ExitCode, String> {
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     match &args.scenario {
         Scenario::Wire { seconds, hostile } => {
-            let rig = rig::Rig::new("wire", &args.out, &args.wait)?;
+            let rig = rig::Rig::new("wire", &args.out, args.wait.name())?;
             let r = attack::run(&rig, *seconds, *hostile)?;
             emit(args, "wire", &r, r.pass)
         }
@@ -150,7 +151,7 @@ fn run(args: &Args) -> Result<ExitCode, String> {
             dir_removals,
             seed,
         } => {
-            let rig = rig::Rig::new("faults", &args.out, &args.wait)?;
+            let rig = rig::Rig::new("faults", &args.out, args.wait.name())?;
             let plan = faults::FaultPlan {
                 client_kills: *client_kills,
                 server_restarts: *server_restarts,
@@ -165,7 +166,7 @@ fn run(args: &Args) -> Result<ExitCode, String> {
             seconds,
             swap_every,
         } => {
-            let rig = rig::Rig::new("soak", &args.out, &args.wait)?;
+            let rig = rig::Rig::new("soak", &args.out, args.wait.name())?;
             let every = Duration::try_from_secs_f64(*swap_every)
                 .map_err(|e| format!("--swap-every: {e}"))?;
             let r = soak::run(&rig, *clients, *seconds, every)?;

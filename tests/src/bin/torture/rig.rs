@@ -135,6 +135,8 @@ impl Rig {
 
     /// A client process that runs forever (to be killed).
     pub fn doomed_client(&self, i: u64) -> Proc {
+        let dir = self.logs.join("doomed");
+        let _ = std::fs::create_dir_all(&dir);
         let mut cmd = Command::new(cargo_bin("srpo-tests", "check_client"));
         cmd.args([
             "--service",
@@ -145,8 +147,14 @@ impl Rig {
         .args(["--seed", &i.to_string(), "--n", "1000000000"])
         .arg("--models")
         .arg(&self.models)
-        .args(self.env.args());
-        Proc::spawn("doomed client", cmd, &self.logs.join("doomed.log"))
+        .args(self.env.args())
+        .env("IOX2_LOG_LEVEL", "Debug");
+        Proc::spawn("doomed client", cmd, &self.doomed_log(i))
+    }
+
+    /// Where doomed client `i` logs (kept: what iceoryx2 did before the kill).
+    pub fn doomed_log(&self, i: u64) -> PathBuf {
+        self.logs.join("doomed").join(format!("{i}.log"))
     }
 
     /// Stops the good clients and collects what they printed.
