@@ -20,7 +20,7 @@
 #define SRPO_WAIT_SPIN 0
 
 /*
- Wait mode: sleep on iceoryx2 events while waiting (no CPU while idle).
+ Wait mode: sleep until the server rings this client's doorbell (no CPU while idle).
  */
 #define SRPO_WAIT_BLOCK 1
 

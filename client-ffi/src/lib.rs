@@ -58,7 +58,7 @@ pub enum SrpoCode {
 
 /// Wait mode: busy-poll for the answer (lowest latency, one core busy while waiting).
 pub const SRPO_WAIT_SPIN: u32 = 0;
-/// Wait mode: sleep on iceoryx2 events while waiting (no CPU while idle).
+/// Wait mode: sleep until the server rings this client's doorbell (no CPU while idle).
 pub const SRPO_WAIT_BLOCK: u32 = 1;
 
 /// Server status `SrpoAnswer::rejected`: none (the request was answered).

@@ -248,7 +248,7 @@ enum Sleep {
 
 impl Connection {
     /// Polls `receive` until it yields, as the wait mode says (spin; or poll `block_spin`,
-    /// then sleep on the wake-clients listener); `None` after `timeout`.
+    /// then sleep on the doorbell or the wake-clients listener); `None` after `timeout`.
     fn await_answer<R>(
         &self,
         timeout: Duration,
