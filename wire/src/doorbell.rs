@@ -55,9 +55,25 @@ impl DoorbellNames {
         SocketAddr::from_abstract_name(format!("srpo-doorbell/{:016x}/server", self.key))
     }
 
-    /// The doorbell of the client whose iceoryx2 client port id is `client_id`.
+    /// The doorbell of the client whose iceoryx2 client port id is `client_id`. Written into
+    /// a stack buffer: the server names one per answer, and the request path allocates nothing.
     pub fn client(&self, client_id: u128) -> io::Result<SocketAddr> {
-        SocketAddr::from_abstract_name(format!("srpo-doorbell/{:016x}/{client_id:032x}", self.key))
+        const PREFIX: &[u8] = b"srpo-doorbell/";
+        let mut name = [0u8; PREFIX.len() + 16 + 1 + 32];
+        name[..PREFIX.len()].copy_from_slice(PREFIX);
+        let (key, rest) = name[PREFIX.len()..].split_at_mut(16);
+        hex(u128::from(self.key), key);
+        rest[0] = b'/';
+        hex(client_id, &mut rest[1..]);
+        SocketAddr::from_abstract_name(name)
+    }
+}
+
+/// Writes the low `out.len()` hex digits of `v` into `out`, most significant first (`{:0Nx}`).
+fn hex(mut v: u128, out: &mut [u8]) {
+    for d in out.iter_mut().rev() {
+        *d = b"0123456789abcdef"[(v & 0xf) as usize];
+        v >>= 4;
     }
 }
 
@@ -270,6 +286,15 @@ mod tests {
         assert_eq!(second.map_err(|e| e.kind()), Err(ErrorKind::AddrInUse));
         drop(first);
         Doorbell::bind(&addr).expect("bind after drop");
+    }
+
+    #[test]
+    fn client_names_are_the_formatted_ones() {
+        let n = names("format");
+        let id = 0x0123_4567_89ab_cdef_0011_2233_4455_6677_u128;
+        let want = format!("srpo-doorbell/{:016x}/{id:032x}", n.key);
+        let got = n.client(id).expect("addr");
+        assert_eq!(got.as_abstract_name(), Some(want.as_bytes()));
     }
 
     #[test]
