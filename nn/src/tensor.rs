@@ -1,4 +1,5 @@
-//! Activations and parameters as nalgebra matrices, and the one GEMM everything goes through.
+//! Activations and parameters as nalgebra matrices, and the one GEMM everything goes through
+//! (`srpo-compute`'s).
 //!
 //! Layout: a batch is a `[features, batch]` column-major matrix, so each sample is one
 //! contiguous column (LayerNorm and the per-sample losses read it in order). A Linear weight is
@@ -20,119 +21,26 @@ pub enum Op {
     T,
 }
 
-/// Below this many multiply-adds (32M: the behaviour model's 1024-wide layers at batch ≥ 256)
-/// a product runs on the calling thread — smaller ones are parallelised a level up, by running
-/// independent networks at once; above it the columns of the result are split across the rayon
-/// pool (each column is written by one thread in one
-/// order, so results do not depend on the thread count).
-const PARALLEL_MACS: usize = 1 << 25;
-
-/// `c = alpha * op(a) * op(b) + beta * c`, through matrixmultiply's runtime-dispatched SIMD
-/// sgemm. Panics if the shapes do not chain (a programming error, never input-dependent).
-#[allow(unsafe_code)]
+/// `c = alpha * op(a) * op(b) + beta * c`, through `srpo-compute`'s training GEMM. Panics if
+/// the shapes do not chain (a programming error, never input-dependent).
 pub fn gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut Mat) {
-    let (m, k) = dims(a, op_a);
-    let (kb, n) = dims(b, op_b);
-    assert!(
-        k == kb && c.nrows() == m && c.ncols() == n,
-        "gemm shapes: op(a) {m}x{k}, op(b) {kb}x{n}, c {}x{}",
-        c.nrows(),
-        c.ncols()
+    let c_rows = c.nrows();
+    srpo_compute::gemm::gemm(
+        alpha,
+        operand(a, op_a),
+        operand(b, op_b),
+        beta,
+        c.as_mut_slice(),
+        c_rows,
     );
-    if m == 0 || n == 0 {
-        return;
-    }
-    // a one-row or rank-one product (the scalar heads of Q and V) wastes most of a packed SIMD
-    // kernel's tile; plain loops over contiguous columns are several times faster there
-    if m == 1 || k == 1 {
-        thin_gemm(alpha, a, op_a, b, op_b, beta, c);
-        return;
-    }
-    let (rsa, csa) = strides(a, op_a);
-    let (rsb, csb) = strides(b, op_b);
-    let ldc = c.nrows();
-    let a = a.as_slice();
-    let b = b.as_slice();
-    let chunks = if m * n * k >= PARALLEL_MACS && n >= 2 {
-        rayon::current_num_threads().min(n)
-    } else {
-        1
-    };
-    let cols_per = n.div_ceil(chunks);
-    let run = |col0: usize, c_cols: &mut [f32]| {
-        let cols = c_cols.len() / ldc;
-        let b_off = col0 * csb;
-        // SAFETY: `a` holds m*k values addressed by (rsa, csa); `b[b_off..]` holds the k x cols
-        // block addressed by (rsb, csb) because col0 + cols <= n; `c_cols` is exactly m x cols
-        // column-major with leading dimension ldc = m. The slices do not alias (c is borrowed
-        // mutably and disjointly per chunk, a and b immutably).
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                cols,
-                alpha,
-                a.as_ptr(),
-                rsa as isize,
-                csa as isize,
-                b[b_off..].as_ptr(),
-                rsb as isize,
-                csb as isize,
-                beta,
-                c_cols.as_mut_ptr(),
-                1,
-                ldc as isize,
-            );
-        }
-    };
-    if chunks == 1 {
-        run(0, c.as_mut_slice());
-    } else {
-        use rayon::prelude::*;
-        c.as_mut_slice()
-            .par_chunks_mut(cols_per * ldc)
-            .enumerate()
-            .for_each(|(i, part)| run(i * cols_per, part));
-    }
 }
 
-/// `gemm` for m == 1 or k == 1 with explicit loops (no allocation: a one-row or one-column
-/// operand is contiguous whichever way it is transposed).
-fn thin_gemm(alpha: f32, a: &Mat, op_a: Op, b: &Mat, op_b: Op, beta: f32, c: &mut Mat) {
-    let av = a.as_slice();
-    let n = c.ncols();
-    let scale = |v: f32| if beta == 0.0 { 0.0 } else { beta * v };
-    if dims(a, op_a).1 == 1 {
-        for j in 0..n {
-            let bj = if op_b == Op::N { b[(0, j)] } else { b[(j, 0)] };
-            for (cv, av) in c.column_mut(j).iter_mut().zip(av) {
-                *cv = scale(*cv) + alpha * av * bj;
-            }
-        }
-        return;
-    }
-    // m == 1: one dot product per column of op(b)
-    for j in 0..n {
-        let dot: f32 = if op_b == Op::N {
-            b.column(j).iter().zip(av).map(|(x, y)| x * y).sum()
-        } else {
-            av.iter().enumerate().map(|(p, y)| b[(j, p)] * y).sum()
-        };
-        c[(0, j)] = scale(c[(0, j)]) + alpha * dot;
-    }
-}
-
-fn dims(x: &Mat, op: Op) -> (usize, usize) {
-    match op {
-        Op::N => (x.nrows(), x.ncols()),
-        Op::T => (x.ncols(), x.nrows()),
-    }
-}
-
-fn strides(x: &Mat, op: Op) -> (usize, usize) {
-    match op {
-        Op::N => (1, x.nrows()),
-        Op::T => (x.nrows(), 1),
+fn operand(x: &Mat, op: Op) -> srpo_compute::gemm::Operand<'_> {
+    srpo_compute::gemm::Operand {
+        data: x.as_slice(),
+        rows: x.nrows(),
+        cols: x.ncols(),
+        transposed: op == Op::T,
     }
 }
 

@@ -2,9 +2,10 @@
 
 use std::cell::RefCell;
 
-use srpo_model_format::{Activation, ObsNorm, PolicyWeights};
-
-use crate::kernel::{self, Kernel, KernelUnavailable, PackedLayer};
+use srpo_compute::matvec::MatVecLayer;
+use srpo_compute::panel::{Epilogue, PanelLinear};
+use srpo_compute::{Kernel, KernelUnavailable};
+use srpo_model_format::{Activation, Linear, ObsNorm, PolicyWeights};
 
 /// Wrong buffer sizes handed to [`Policy::act`] or [`Policy::act_batch`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -36,7 +37,8 @@ pub enum ActError {
     },
 }
 
-/// Working memory for one forward pass at a time; reused across calls without allocating.
+/// Working memory for one forward pass at a time; reused across calls without allocating
+/// (a batch larger than any before grows it once).
 #[derive(Debug, Default, Clone)]
 pub struct Scratch {
     a: Vec<f32>,
@@ -47,15 +49,26 @@ pub struct Scratch {
 impl Scratch {
     /// Scratch sized for `policy`, so its first call does not allocate either.
     pub fn for_policy(policy: &Policy) -> Self {
+        Self::for_batch(policy, 1)
+    }
+
+    /// Scratch sized for batches of up to `rows` observations of `policy`.
+    pub fn for_batch(policy: &Policy, rows: usize) -> Self {
         let mut s = Scratch::default();
-        s.fit(policy);
+        s.fit_rows(policy, rows);
         s
     }
 
     fn fit(&mut self, p: &Policy) {
-        if self.a.len() < p.max_width {
-            self.a.resize(p.max_width, 0.0);
-            self.b.resize(p.max_width, 0.0);
+        self.fit_rows(p, 1);
+    }
+
+    /// Room for `rows` observations' activations.
+    fn fit_rows(&mut self, p: &Policy, rows: usize) {
+        let len = p.max_width * rows;
+        if self.a.len() < len {
+            self.a.resize(len, 0.0);
+            self.b.resize(len, 0.0);
         }
         if self.nz.len() < p.max_width {
             self.nz.resize(p.max_width, 0);
@@ -67,11 +80,41 @@ thread_local! {
     static THREAD_SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
 }
 
+/// One layer packed both ways: for one observation and for batches.
+#[derive(Debug, Clone)]
+struct Layer {
+    single: MatVecLayer,
+    batch: PanelLinear,
+    /// The activation after the layer; ReLU is fused into both kernels' stores.
+    activation: Activation,
+}
+
+impl Layer {
+    fn pack(l: &Linear, activation: Activation, kernel: Kernel) -> Self {
+        let relu = activation == Activation::Relu;
+        let dims = (l.out_dim, l.in_dim);
+        Layer {
+            single: MatVecLayer::pack(kernel, dims, &l.weight, &l.bias, relu),
+            batch: PanelLinear::pack(kernel, dims, |r, c| l.weight[r * l.in_dim + c], &l.bias),
+            activation,
+        }
+    }
+
+    /// The activation the kernels do not fuse, applied to `v`.
+    fn finish(&self, v: &mut [f32]) {
+        if !matches!(self.activation, Activation::Relu | Activation::Identity) {
+            for x in v {
+                *x = self.activation.apply(*x);
+            }
+        }
+    }
+}
+
 /// A policy ready to act: immutable, `Send + Sync`, weights packed for one [`Kernel`].
 #[derive(Debug, Clone)]
 pub struct Policy {
     kernel: Kernel,
-    layers: Vec<PackedLayer>,
+    layers: Vec<Layer>,
     obs_norm: Option<ObsNorm>,
     output_activation: Activation,
     obs_dim: usize,
@@ -88,16 +131,12 @@ impl Policy {
 
     /// Prepares `weights` for a given kernel, if this CPU runs it.
     pub fn with_kernel(weights: &PolicyWeights, kernel: Kernel) -> Result<Self, KernelUnavailable> {
-        if kernel.is_available() {
-            Ok(Self::pack(weights, kernel))
-        } else {
-            Err(KernelUnavailable(kernel))
-        }
+        Ok(Self::pack(weights, kernel.checked()?))
     }
 
     fn pack(w: &PolicyWeights, kernel: Kernel) -> Self {
         let n = w.layers().len();
-        let layers: Vec<PackedLayer> = w
+        let layers: Vec<Layer> = w
             .layers()
             .iter()
             .enumerate()
@@ -108,12 +147,12 @@ impl Policy {
                 } else {
                     w.activation()
                 };
-                PackedLayer::pack(l, act, kernel)
+                Layer::pack(l, act, kernel)
             })
             .collect();
         let max_width = layers
             .iter()
-            .map(|l| l.out_pad.max(l.in_dim))
+            .map(|l| l.single.out_pad().max(l.single.in_dim()))
             .max()
             .unwrap_or(0);
         Policy {
@@ -175,8 +214,20 @@ impl Policy {
         Ok(())
     }
 
-    /// Forward passes for a batch of row-major observations `[n, obs_dim]` into `[n, act_dim]`.
-    pub fn act_batch(
+    /// Forward passes for a batch of row-major observations `[n, obs_dim]` into `[n, act_dim]`
+    /// with this thread's scratch (grown on the thread's first batch of a new size; never in
+    /// steady state). See [`Policy::act_batch_with`].
+    pub fn act_batch(&self, obs: &[f32], actions: &mut [f32]) -> Result<(), ActError> {
+        THREAD_SCRATCH.with(|s| match s.try_borrow_mut() {
+            Ok(mut s) => self.act_batch_with(&mut s, obs, actions),
+            Err(_) => self.act_batch_with(&mut Scratch::default(), obs, actions),
+        })
+    }
+
+    /// Forward passes for a batch with caller-owned scratch: one product of the batch with
+    /// each layer (a single observation takes [`Policy::act`]'s path). Equal to `act` row by
+    /// row up to the order of summation.
+    pub fn act_batch_with(
         &self,
         scratch: &mut Scratch,
         obs: &[f32],
@@ -195,28 +246,62 @@ impl Policy {
                 found: actions.len(),
             });
         }
-        scratch.fit(self);
-        for (o, a) in obs
-            .chunks_exact(self.obs_dim)
-            .zip(actions.chunks_exact_mut(self.act_dim))
-        {
-            self.forward(scratch, o, a);
+        if n == 1 {
+            scratch.fit(self);
+            self.forward(scratch, obs, actions);
+        } else {
+            scratch.fit_rows(self, n);
+            self.forward_batch(scratch, obs, actions, n);
         }
         Ok(())
     }
 
-    fn forward(&self, s: &mut Scratch, obs: &[f32], action: &mut [f32]) {
-        let (mut x, mut y) = (&mut s.a, &mut s.b);
+    /// Writes the normalised observations to the front of `x`.
+    fn normalise(&self, obs: &[f32], x: &mut [f32]) {
         match &self.obs_norm {
-            Some(n) => {
-                for (((dst, v), m), sd) in x.iter_mut().zip(obs).zip(&n.mean).zip(&n.std) {
-                    *dst = (v - m) / sd;
+            Some(norm) => {
+                for (row, out) in obs
+                    .chunks_exact(self.obs_dim)
+                    .zip(x.chunks_exact_mut(self.obs_dim))
+                {
+                    for (((dst, v), m), sd) in
+                        out.iter_mut().zip(row).zip(&norm.mean).zip(&norm.std)
+                    {
+                        *dst = (v - m) / sd;
+                    }
                 }
             }
-            None => x[..self.obs_dim].copy_from_slice(obs),
+            None => x[..obs.len()].copy_from_slice(obs),
         }
+    }
+
+    fn forward_batch(&self, s: &mut Scratch, obs: &[f32], actions: &mut [f32], n: usize) {
+        let (mut x, mut y) = (&mut s.a, &mut s.b);
+        self.normalise(obs, x);
         for layer in &self.layers {
-            kernel::dense(self.kernel, layer, &x[..layer.in_dim], &mut s.nz, y);
+            let l = &layer.batch;
+            let epi = if layer.activation == Activation::Relu {
+                Epilogue::Relu
+            } else {
+                Epilogue::Set
+            };
+            let out = &mut y[..n * l.out_dim()];
+            l.run(&x[..n * l.in_dim()], out, n, epi);
+            layer.finish(out);
+            std::mem::swap(&mut x, &mut y);
+        }
+        for (a, v) in actions.iter_mut().zip(x.iter()) {
+            *a = self.output_activation.apply(*v);
+        }
+    }
+
+    fn forward(&self, s: &mut Scratch, obs: &[f32], action: &mut [f32]) {
+        let (mut x, mut y) = (&mut s.a, &mut s.b);
+        self.normalise(obs, x);
+        for layer in &self.layers {
+            let l = &layer.single;
+            l.run(&x[..l.in_dim()], &mut s.nz, y);
+            layer.finish(&mut y[..l.out_dim()]);
             std::mem::swap(&mut x, &mut y);
         }
         for (a, v) in action.iter_mut().zip(x.iter()) {
@@ -278,18 +363,27 @@ mod tests {
             }
         }
 
-        /// A batch gives exactly the single-observation results, row by row.
+        /// A batch gives the single-observation results row by row, for every kernel, batch
+        /// size (every remainder tile) and activation; up to summation order.
         #[test]
-        fn batch_equals_single(n in 1usize..6, seed in any::<u64>()) {
-            let w = weights(&[11, 64, 64, 3], seed, Activation::Relu, false);
-            let p = Policy::new(&w);
+        fn batch_equals_single(
+            n in 1usize..30,
+            hidden in 1usize..80,
+            seed in any::<u64>(),
+            act in prop_oneof![Just(Activation::Relu), Just(Activation::Tanh), Just(Activation::Mish)],
+            norm in any::<bool>(),
+        ) {
+            let w = weights(&[11, hidden, 37, 3], seed, act, norm);
             let obs: Vec<f32> = (0..n * 11).map(|i| (i as f32 * 0.13 + seed as f32 % 5.0).cos()).collect();
-            let mut batch = vec![0.0; n * 3];
-            p.act_batch(&mut Scratch::for_policy(&p), &obs, &mut batch).expect("sizes");
-            for (o, a) in obs.chunks(11).zip(batch.chunks(3)) {
-                let mut one = [0.0; 3];
-                p.act(o, &mut one).expect("sizes");
-                prop_assert_eq!(&one[..], a);
+            for k in Kernel::available() {
+                let p = Policy::with_kernel(&w, k).expect("available");
+                let mut batch = vec![0.0; n * 3];
+                p.act_batch(&obs, &mut batch).expect("sizes");
+                for (o, a) in obs.chunks(11).zip(batch.chunks(3)) {
+                    let mut one = [0.0; 3];
+                    p.act(o, &mut one).expect("sizes");
+                    close(a, &one)?;
+                }
             }
         }
     }
@@ -314,7 +408,7 @@ mod tests {
         );
         let mut s = Scratch::for_policy(&p);
         assert_eq!(
-            p.act_batch(&mut s, &[0.0; 7], &mut [0.0; 2]),
+            p.act_batch_with(&mut s, &[0.0; 7], &mut [0.0; 2]),
             Err(ActError::Ragged {
                 obs_dim: 4,
                 found: 7

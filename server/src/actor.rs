@@ -168,8 +168,9 @@ impl Actor {
     }
 
     /// The actions of `count` observations, row-major `[count, obs_dim]` into
-    /// `[count, act_dim]`, in one call (the SRPO kernel and the samplers take the rows in turn;
-    /// what a batch saves is the per-request transport).
+    /// `[count, act_dim]`, in one call: the SRPO policy multiplies the whole batch by each
+    /// layer at once; the samplers take the rows in turn (what a batch saves them is the
+    /// per-request transport).
     pub fn act_batch(&self, obs: &[f32], actions: &mut [f32]) -> Result<(), String> {
         let (o, a) = (self.obs_dim(), self.act_dim());
         if obs.len() / o.max(1) != actions.len() / a.max(1) {
@@ -179,10 +180,15 @@ impl Actor {
                 actions.len()
             ));
         }
-        for (row, out) in obs.chunks_exact(o).zip(actions.chunks_exact_mut(a)) {
-            self.act(row, out)?;
+        match self {
+            Actor::Srpo(p) => p.act_batch(obs, actions).map_err(|e| e.to_string()),
+            Actor::Sampler(_) => {
+                for (row, out) in obs.chunks_exact(o).zip(actions.chunks_exact_mut(a)) {
+                    self.act(row, out)?;
+                }
+                Ok(())
+            }
         }
-        Ok(())
     }
 
     /// What runs, for the log: the kernel, or the sampler and its N, steps and threads.

@@ -16,12 +16,21 @@ fn act_does_not_allocate_after_warm_up() {
             }
         });
         assert_eq!(info.count_total, 0, "{kernel}: act allocated");
-        let mut s = Scratch::for_policy(&p);
+        let mut s = Scratch::for_batch(&p, 8);
         let batch = rng.vec(17 * 8, 1.0);
         let mut out = [0.0f32; 6 * 8];
         let info = allocation_counter::measure(|| {
-            p.act_batch(&mut s, &batch, &mut out)
+            p.act_batch_with(&mut s, &batch, &mut out)
                 .unwrap_or_else(|e| panic!("{e}"));
+        });
+        assert_eq!(info.count_total, 0, "{kernel}: act_batch_with allocated");
+        p.act_batch(&batch, &mut out)
+            .unwrap_or_else(|e| panic!("{e}")); // warms the thread scratch
+        let info = allocation_counter::measure(|| {
+            for _ in 0..10 {
+                p.act_batch(&batch, &mut out)
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
         });
         assert_eq!(info.count_total, 0, "{kernel}: act_batch allocated");
     }

@@ -19,32 +19,17 @@ use srpo_train::stages::policy::{PolicyStage, SrpoConfig, Twin, Weighting};
 const DIMS: (usize, usize) = (17, 6);
 const BATCH: usize = 256;
 
-fn randn(rows: usize, cols: usize, rng: &mut Rng) -> Mat {
-    Mat::from_fn(rows, cols, |_, _| rng.normal())
-}
-
-fn batch(rng: &mut Rng) -> Batch {
-    let (s, a) = DIMS;
-    Batch {
-        s: randn(s, BATCH, rng),
-        a: Mat::from_fn(a, BATCH, |_, _| rng.uniform() * 2.0 - 1.0),
-        r: randn(1, BATCH, rng),
-        s_next: randn(s, BATCH, rng),
-        d: Mat::zeros(1, BATCH),
-    }
-}
-
 fn steps(c: &mut Criterion) {
     let mut rng = Rng::new(1);
     let (s, a) = DIMS;
-    let data = batch(&mut rng);
+    let data = Batch::random(DIMS, BATCH, &mut rng);
     let behavior = ScoreNet::init(BehaviorSpec::default(), s, a, &mut rng);
     let critic = IqlCritic::init(CriticSpec::default(), s, a, &mut rng);
     let mut g = c.benchmark_group("training_step_b256");
     g.sample_size(20);
 
     let t: Vec<f32> = (0..BATCH).map(|_| rng.uniform() * 0.96 + 0.02).collect();
-    let x = randn(a, BATCH, &mut rng);
+    let x = Mat::from_fn(a, BATCH, |_, _| rng.normal());
     g.bench_function("behavior_eval_forward", |b| {
         b.iter(|| behavior.forward(black_box(&x), &t, &data.s))
     });

@@ -6,6 +6,7 @@ pub mod behavior;
 pub mod critic;
 pub mod policy;
 
+use srpo_nn::rng::Rng;
 use srpo_nn::tensor::{Mat, from_samples};
 
 use crate::data::Dataset;
@@ -42,6 +43,20 @@ impl Batch {
             r: rows(&data.rew, 1),
             s_next: rows(&data.next_obs, data.obs_dim),
             d: rows(&data.done, 1),
+        }
+    }
+
+    /// `n` random transitions of the given widths (standard-normal states and rewards,
+    /// uniform actions in [−1, 1], no terminals): what the step benchmarks train on.
+    pub fn random((obs_dim, act_dim): (usize, usize), n: usize, rng: &mut Rng) -> Batch {
+        let mut randn = |rows: usize| Mat::from_fn(rows, n, |_, _| rng.normal());
+        let (s, r, s_next) = (randn(obs_dim), randn(1), randn(obs_dim));
+        Batch {
+            s,
+            a: Mat::from_fn(act_dim, n, |_, _| rng.uniform() * 2.0 - 1.0),
+            r,
+            s_next,
+            d: Mat::zeros(1, n),
         }
     }
 

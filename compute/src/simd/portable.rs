@@ -1,5 +1,5 @@
-//! The dense kernel on plain arrays of 8 floats, for any target. Multiply and add stay
-//! separate: a fused `mul_add` is a libm call where the target has no FMA instruction.
+//! The kernels on plain arrays of 8 floats, for any target. Multiply and add stay separate: a
+//! fused `mul_add` is a libm call where the target has no FMA instruction.
 
 type V = [f32; 8];
 const W: usize = 8;
@@ -39,4 +39,6 @@ unsafe fn max0(a: V) -> V {
     a.map(|v| v.max(0.0))
 }
 
-super::dense_kernel!();
+crate::matvec::matvec_kernel!();
+crate::panel::panel_kernel!(4; [1, 2, 3];);
+crate::peak::peak_kernel!();

@@ -1,0 +1,214 @@
+//! `srpo-kernels`: the machine's FMA limit and how close the training kernels come to it.
+//!
+//! Measures, in one run: the FMA peak (a register-only loop of independent FMAs, best of five)
+//! on 1 and N threads for every kernel this CPU runs; the training GEMM at the stages' shapes (the
+//! behaviour model's 256↔1024 layers at batch 256 and 2048: forward, weight gradient, input
+//! gradient); and one step of each training stage, with the GEMM FLOP/s the step sustains
+//! (multiply-adds counted by `srpo-compute`), each as a share of the peak at that thread
+//! count. Medians of `--reps` timed repetitions.
+#![forbid(unsafe_code)]
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use srpo_compute::Kernel;
+use srpo_compute::gemm::{self, Operand};
+use srpo_compute::peak::fma_gflops;
+use srpo_model_format::{BehaviorSpec, CriticSpec};
+use srpo_nn::nets::{IqlCritic, ScoreNet};
+use srpo_nn::optim::Cosine;
+use srpo_nn::rng::Rng;
+use srpo_train::stages::Batch;
+use srpo_train::stages::behavior::BehaviorStage;
+use srpo_train::stages::critic::{CriticStage, IqlConfig};
+use srpo_train::stages::policy::{PolicyStage, SrpoConfig, Twin, Weighting};
+
+/// FMA peak, training GEMMs and training steps, each as a share of the peak.
+#[derive(Debug, Parser)]
+#[command(name = "srpo-kernels", version, about)]
+struct Cli {
+    /// Thread counts to measure (the rayon pool's size for GEMMs and steps).
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 2])]
+    threads: Vec<usize>,
+    /// Batch sizes of the GEMM shapes and the steps.
+    #[arg(long, value_delimiter = ',', default_values_t = [256, 2048])]
+    batches: Vec<usize>,
+    /// Timed repetitions per figure (the median is reported).
+    #[arg(long, default_value_t = 7)]
+    reps: usize,
+    /// What to measure (the shares need `peak`).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Section::Peak, Section::Gemm, Section::Steps])]
+    sections: Vec<Section>,
+}
+
+/// A part of the report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Section {
+    /// The FMA peak.
+    Peak,
+    /// The training GEMM at the stages' shapes.
+    Gemm,
+    /// One step of each training stage.
+    Steps,
+}
+
+/// The trainer's allocator, so that steps pay what they pay in `srpo-train` (jemalloc keeps
+/// freed pages; glibc returns the large activations' pages and faults them in again).
+#[global_allocator]
+static ALLOC: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
+/// HalfCheetah's widths, the paper's networks.
+const DIMS: (usize, usize) = (17, 6);
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Median seconds of `reps` runs of `f` after one warm-up run.
+fn time(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    median(
+        (0..reps.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let best = Kernel::best();
+    let mut peak = Vec::new();
+    if cli.sections.contains(&Section::Peak) {
+        println!("# FMA peak (register-only loop), GFLOP/s");
+    }
+    for &t in cli
+        .threads
+        .iter()
+        .filter(|_| cli.sections.contains(&Section::Peak))
+    {
+        for k in Kernel::available() {
+            // the limit is the best rate seen: anything else on the machine only lowers it
+            let g = (0..5)
+                .map(|_| fma_gflops(k, t, 50_000_000))
+                .fold(0.0, f64::max);
+            println!("{:10} threads={t}  {g:7.1}", k.name());
+            if k == best {
+                peak.push((t, g));
+            }
+        }
+    }
+    let peak_at = |t: usize| peak.iter().find(|p| p.0 == t).map_or(f64::NAN, |p| p.1);
+
+    if cli.sections.contains(&Section::Gemm) {
+        println!("\n# training GEMM ({best}), GFLOP/s and share of the peak at that thread count");
+    }
+    for &t in cli
+        .threads
+        .iter()
+        .filter(|_| cli.sections.contains(&Section::Gemm))
+    {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .context("building the thread pool")?;
+        for &b in &cli.batches {
+            for (name, m, k, n, ta, tb) in [
+                ("fwd 256->1024", 1024, 256, b, false, false),
+                ("fwd 1024->256", 256, 1024, b, false, false),
+                ("dW 1024x256", 1024, b, 256, false, true),
+                ("dx 1024->256", 256, 1024, b, true, false),
+            ] {
+                let fill = |len: usize| -> Vec<f32> {
+                    (0..len).map(|i| ((i % 97) as f32 * 0.01).sin()).collect()
+                };
+                let (ad, bd) = (fill(m * k), fill(k * n));
+                let (ar, ac) = if ta { (k, m) } else { (m, k) };
+                let (br, bc) = if tb { (n, k) } else { (k, n) };
+                let a = Operand {
+                    data: &ad,
+                    rows: ar,
+                    cols: ac,
+                    transposed: ta,
+                };
+                let bo = Operand {
+                    data: &bd,
+                    rows: br,
+                    cols: bc,
+                    transposed: tb,
+                };
+                let mut c = vec![0.0f32; m * n];
+                let s = pool.install(|| time(cli.reps, || gemm::gemm(1.0, a, bo, 0.0, &mut c, m)));
+                let g = 2.0 * (m * k * n) as f64 / s / 1e9;
+                println!(
+                    "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5}  {g:7.1} GFLOP/s  {:5.1} %",
+                    100.0 * g / peak_at(t)
+                );
+            }
+        }
+    }
+    if !cli.sections.contains(&Section::Steps) {
+        return Ok(());
+    }
+
+    println!("\n# training steps: steps/s, GEMM GFLOP/s over the whole step, share of the peak");
+    let (s, a) = DIMS;
+    for &t in &cli.threads {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .context("building the thread pool")?;
+        for &b in &cli.batches {
+            pool.install(|| {
+                let mut rng = Rng::new(1);
+                let data = Batch::random(DIMS, b, &mut rng);
+                let behavior = ScoreNet::init(BehaviorSpec::default(), s, a, &mut rng);
+                let critic = IqlCritic::init(CriticSpec::default(), s, a, &mut rng);
+                let mut step_rng = rng.fork();
+                let report = |stage: &str, f: &mut dyn FnMut()| {
+                    let macs0 = gemm::macs_done();
+                    let reps = cli.reps;
+                    let secs = time(reps, &mut *f);
+                    let macs = (gemm::macs_done() - macs0) as f64 / (reps + 1) as f64;
+                    let g = 2.0 * macs / secs / 1e9;
+                    println!(
+                        "threads={t} batch={b:5} {stage:9} {:8.2} steps/s  {g:7.1} GFLOP/s  {:5.1} %",
+                        1.0 / secs,
+                        100.0 * g / peak_at(t)
+                    );
+                };
+                let mut stage = BehaviorStage::new(BehaviorSpec::default(), s, a, 3e-4, &mut rng);
+                report("behaviour", &mut || {
+                    stage.step(&data, &mut step_rng);
+                });
+                let mut stage = CriticStage::resume(critic.clone(), IqlConfig::default());
+                report("critic", &mut || {
+                    stage.step(&data);
+                });
+                let schedule = Cosine {
+                    lr: 3e-4,
+                    lr_min: 0.0,
+                    t_max: 1_000_000,
+                };
+                let config = SrpoConfig {
+                    beta: 0.05,
+                    weighting: Weighting::Vds,
+                    baseline: false,
+                    rms_normalize: false,
+                    twin: Twin::Mean,
+                };
+                let mut stage = PolicyStage::new(s, &[256, 256], a, schedule, config, &mut rng);
+                let mut policy_rng = rng.fork();
+                report("policy", &mut || {
+                    stage.step(&data.s, &behavior, &critic, &mut policy_rng);
+                });
+            });
+        }
+    }
+    Ok(())
+}

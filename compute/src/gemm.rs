@@ -1,0 +1,212 @@
+//! The training GEMM: `c = alpha · op(a) · op(b) + beta · c` on column-major f32 matrices.
+//!
+//! Products go through matrixmultiply's run-time-dispatched SIMD sgemm (packing both operands,
+//! cache-blocked); large ones are split by columns of the result over the rayon pool, each
+//! column written by one thread in one order, so results do not depend on the thread count.
+//! One-row and rank-one products (the scalar heads of Q and V) use plain loops instead.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// A column-major matrix operand, used as stored or transposed (no copy: only the strides
+/// change).
+#[derive(Debug, Clone, Copy)]
+pub struct Operand<'a> {
+    /// `rows × cols` values, column-major.
+    pub data: &'a [f32],
+    /// Stored rows.
+    pub rows: usize,
+    /// Stored columns.
+    pub cols: usize,
+    /// Whether the product uses the transpose.
+    pub transposed: bool,
+}
+
+impl Operand<'_> {
+    /// `(rows, cols)` of the operand as the product sees it.
+    fn dims(&self) -> (usize, usize) {
+        if self.transposed {
+            (self.cols, self.rows)
+        } else {
+            (self.rows, self.cols)
+        }
+    }
+
+    /// `(row stride, column stride)` of the operand as the product sees it.
+    fn strides(&self) -> (usize, usize) {
+        if self.transposed {
+            (self.rows, 1)
+        } else {
+            (1, self.rows)
+        }
+    }
+
+    /// Element `(i, j)` of the operand as the product sees it.
+    fn at(&self, i: usize, j: usize) -> f32 {
+        let (rs, cs) = self.strides();
+        self.data[i * rs + j * cs]
+    }
+}
+
+/// Multiply-adds done by [`gemm`] in this process, for reporting a stage's GEMM rate.
+static MACS: AtomicU64 = AtomicU64::new(0);
+
+/// Multiply-adds done by [`gemm`] in this process so far (one relaxed atomic per product).
+pub fn macs_done() -> u64 {
+    MACS.load(Ordering::Relaxed)
+}
+
+/// Below this many multiply-adds (32M: the behaviour model's 1024-wide layers at batch ≥ 256)
+/// a product runs on the calling thread — smaller ones are parallelised a level up, by running
+/// independent networks at once; above it the columns of the result are split across the
+/// rayon pool.
+const PARALLEL_MACS: usize = 1 << 25;
+
+/// `c = alpha · op(a) · op(b) + beta · c` for `c` of `c_rows` rows, column-major.
+///
+/// # Panics
+/// If the shapes do not chain or a slice is shorter than its shape (a programming error,
+/// never input-dependent).
+#[allow(unsafe_code)]
+pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows: usize) {
+    let (m, k) = a.dims();
+    let (kb, n) = b.dims();
+    assert!(
+        k == kb
+            && c_rows == m
+            && c.len() == m * n
+            && a.data.len() == a.rows * a.cols
+            && b.data.len() == b.rows * b.cols,
+        "gemm shapes: op(a) {m}x{k}, op(b) {kb}x{n}, c {} values of {c_rows} rows",
+        c.len()
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    MACS.fetch_add((m * n * k) as u64, Ordering::Relaxed);
+    // a one-row or rank-one product wastes most of a packed SIMD kernel's tile; plain loops
+    // over contiguous columns are several times faster there
+    if m == 1 || k == 1 {
+        thin_gemm(alpha, a, b, beta, c, m);
+        return;
+    }
+    let (rsa, csa) = a.strides();
+    let (rsb, csb) = b.strides();
+    let chunks = if m * n * k >= PARALLEL_MACS && n >= 2 {
+        rayon::current_num_threads().min(n)
+    } else {
+        1
+    };
+    let cols_per = n.div_ceil(chunks);
+    let run = |col0: usize, c_cols: &mut [f32]| {
+        let cols = c_cols.len() / m;
+        let b_off = col0 * csb;
+        // SAFETY: `a` holds m·k values addressed by (rsa, csa); `b[b_off..]` holds the
+        // k × cols block addressed by (rsb, csb) because col0 + cols <= n; `c_cols` is exactly
+        // m × cols column-major with leading dimension m (all asserted above). The slices do
+        // not alias (c is borrowed mutably and disjointly per chunk, a and b immutably).
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                cols,
+                alpha,
+                a.data.as_ptr(),
+                rsa as isize,
+                csa as isize,
+                b.data[b_off..].as_ptr(),
+                rsb as isize,
+                csb as isize,
+                beta,
+                c_cols.as_mut_ptr(),
+                1,
+                m as isize,
+            );
+        }
+    };
+    if chunks == 1 {
+        run(0, c);
+    } else {
+        use rayon::prelude::*;
+        c.par_chunks_mut(cols_per * m)
+            .enumerate()
+            .for_each(|(i, part)| run(i * cols_per, part));
+    }
+}
+
+/// `gemm` for m == 1 or k == 1 with explicit loops, no allocation.
+fn thin_gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], m: usize) {
+    let (_, k) = a.dims();
+    let n = c.len() / m;
+    let scale = |v: f32| if beta == 0.0 { 0.0 } else { beta * v };
+    if k == 1 {
+        // rank one: c[:, j] = beta c[:, j] + alpha a[:, 0] b[0, j]
+        for j in 0..n {
+            let bj = b.at(0, j);
+            for (i, cv) in c[j * m..(j + 1) * m].iter_mut().enumerate() {
+                *cv = scale(*cv) + alpha * a.at(i, 0) * bj;
+            }
+        }
+        return;
+    }
+    // m == 1: one dot product per column of op(b); a's single row is contiguous either way
+    for (j, cj) in c.iter_mut().enumerate().take(n) {
+        let dot: f32 = (0..k).map(|p| b.at(p, j) * a.data[p]).sum();
+        *cj = scale(*cj) + alpha * dot;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fill(len: usize, s: f32) -> Vec<f32> {
+        (0..len).map(|i| ((i * 7 % 101) as f32 * s).sin()).collect()
+    }
+
+    #[test]
+    fn gemm_matches_naive_for_every_transpose_and_the_parallel_split() {
+        for (m, k, n) in [
+            (3, 5, 4),
+            (130, 70, 300),
+            (256, 64, 129),
+            (1, 40, 33),
+            (37, 1, 20),
+            (1, 1, 5),
+            (512, 256, 260),
+        ] {
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let (ar, ac) = if ta { (k, m) } else { (m, k) };
+                let (br, bc) = if tb { (n, k) } else { (k, n) };
+                let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
+                let a = Operand {
+                    data: &ad,
+                    rows: ar,
+                    cols: ac,
+                    transposed: ta,
+                };
+                let b = Operand {
+                    data: &bd,
+                    rows: br,
+                    cols: bc,
+                    transposed: tb,
+                };
+                let mut c = fill(m * n, 0.3);
+                let c0 = c.clone();
+                gemm(0.5, a, b, 2.0, &mut c, m);
+                for j in 0..n {
+                    for i in 0..m {
+                        let dot: f64 = (0..k)
+                            .map(|p| f64::from(a.at(i, p)) * f64::from(b.at(p, j)))
+                            .sum();
+                        let want = 0.5 * dot + 2.0 * f64::from(c0[j * m + i]);
+                        let err = (f64::from(c[j * m + i]) - want).abs();
+                        assert!(
+                            err < 1e-3 * (1.0 + want.abs()),
+                            "{m}x{k}x{n} {ta}{tb}: {err}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
