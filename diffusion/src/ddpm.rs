@@ -1,6 +1,6 @@
 //! Ancestral DDPM reverse steps, applied in place to all candidates at once.
 
-use srpo_nn::tensor::Mat;
+use srpo_infer::Mat;
 
 use crate::schedule::Ddpm;
 

@@ -3,8 +3,8 @@
 //! into intervals of orders [3, …, 3, 2, 1] (15 NFE → [3, 3, 3, 3, 2, 1]). All coefficients are
 //! computed once per plan, in f64.
 
-use srpo_nn::tensor::Mat;
-use srpo_nn::vp::VpSchedule;
+use srpo_infer::Mat;
+use srpo_infer::vp::VpSchedule;
 
 /// Where SfBC starts (t = T = 1).
 pub const T_START: f64 = 1.0;

@@ -3,9 +3,10 @@
 //! Implemented for the learned networks packed for inference ([`PackedScoreNet`],
 //! [`PackedTwinQ`]) and for the analytic [`GaussianMixture`] and [`QuadraticQ`] the tests use.
 
-use srpo_nn::mixture::GaussianMixture;
-use srpo_nn::nets::{MlpScratch, PackedMlp, PackedScoreNet, ScoreNetScratch, TwinQ};
-use srpo_nn::tensor::Mat;
+use srpo_infer::Mat;
+use srpo_infer::mixture::GaussianMixture;
+use srpo_infer::nets::{MlpScratch, PackedMlp, PackedScoreNet, ScoreNetScratch};
+use srpo_infer::weights::TwinQWeights;
 
 /// A noise predictor ε(x_t, t, s).
 pub trait EpsModel: Send + Sync + 'static {
@@ -49,7 +50,7 @@ pub struct PackedTwinQ {
 
 impl PackedTwinQ {
     /// Packs both heads (the sampler uses the critic's target twin).
-    pub fn new(q: &TwinQ) -> Self {
+    pub fn new(q: &TwinQWeights) -> Self {
         PackedTwinQ {
             q1: PackedMlp::new(&q.q1),
             q2: PackedMlp::new(&q.q2),

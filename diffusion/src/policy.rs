@@ -3,10 +3,11 @@
 
 use std::sync::{Arc, Mutex};
 
+use srpo_infer::Mat;
+use srpo_infer::nets::PackedScoreNet;
+use srpo_infer::rng::Rng;
+use srpo_infer::weights::{CriticWeights, LoadError, ScoreNetWeights};
 use srpo_model_format::ModelFile;
-use srpo_nn::nets::{IqlCritic, LoadError, PackedScoreNet, ScoreNet};
-use srpo_nn::rng::Rng;
-use srpo_nn::tensor::Mat;
 
 use crate::ddpm::{self, Variant};
 use crate::dpm_solver::Plan;
@@ -252,8 +253,8 @@ impl LearnedSampler {
         let b = model.behavior.as_ref().ok_or(SampleError::NoBehavior)?;
         let c = model.critic.as_ref().ok_or(SampleError::NoCritic)?;
         let load = |what| move |error| SampleError::Load { what, error };
-        let eps = ScoreNet::from_component(b, s, a).map_err(load("behaviour model"))?;
-        let critic = IqlCritic::from_component(c, s, a).map_err(load("critic"))?;
+        let eps = ScoreNetWeights::from_component(b, s, a).map_err(load("behaviour model"))?;
+        let critic = CriticWeights::from_component(c, s, a).map_err(load("critic"))?;
         let (eps, q) = (
             PackedScoreNet::new(&eps),
             PackedTwinQ::new(&critic.q_target),

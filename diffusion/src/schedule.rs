@@ -1,7 +1,7 @@
 //! The discrete DDPM schedule IDQL and Diffusion-QL sample with (spec §10.1, "vp" betas), and
 //! where each of its steps sits on the continuous VP-SDE of SRPO's behaviour model.
 
-use srpo_nn::vp::VpSchedule;
+use srpo_infer::vp::VpSchedule;
 
 /// IDQL's β_min.
 const B_MIN: f64 = 0.1;

@@ -5,10 +5,10 @@
 use srpo_diffusion::dpm_solver::{Plan, T_END, T_START};
 use srpo_diffusion::model::{EpsModel, QuadraticQ};
 use srpo_diffusion::{DiffusionPolicy, SampleError, SamplerConfig, SamplerKind};
-use srpo_nn::mixture::GaussianMixture;
-use srpo_nn::rng::Rng;
-use srpo_nn::tensor::Mat;
-use srpo_nn::vp::VpSchedule;
+use srpo_infer::Mat;
+use srpo_infer::mixture::GaussianMixture;
+use srpo_infer::rng::Rng;
+use srpo_infer::vp::VpSchedule;
 
 /// A bimodal 1D behaviour: 30 % at −0.5, 70 % at +0.4, each with std 0.1.
 fn bimodal() -> GaussianMixture {

@@ -4,20 +4,22 @@
 //! - [`layers`]: Linear, activations, LayerNorm, Dropout, Gaussian Fourier features — each a
 //!   forward and a backward, checked against finite differences;
 //! - [`nets`]: the Dirac policy / Q / V MLPs, the IQL critic and the ScoreNet behaviour model,
-//!   loadable from and storable to upstream state_dict names;
+//!   loadable from and storable to upstream state_dict names (through `srpo-infer`'s plain
+//!   weights, where the names are written once), and packable into `srpo-infer`'s frozen nets;
 //! - [`optim`]: Adam/AdamW as PyTorch computes them, the cosine schedule;
-//! - [`packed`]: frozen Linear layers packed once for inference (`srpo-compute`'s panels);
-//! - [`vp`]: the VP-SDE schedule;
-//! - [`rng`]: the seedable, checkpointable random generator.
+//! - [`vp`], [`rng`], [`mixture`]: re-exported from `srpo-infer`.
 #![deny(missing_docs)]
 // the SIMD kernels, and their unsafe, live in srpo-compute
 #![forbid(unsafe_code)]
 
 pub mod layers;
-pub mod mixture;
 pub mod nets;
 pub mod optim;
-pub mod packed;
-pub mod rng;
 pub mod tensor;
-pub mod vp;
+
+/// The analytic Gaussian-mixture ε* (from `srpo-infer`).
+pub use srpo_infer::mixture;
+/// The seedable, checkpointable generator (from `srpo-infer`).
+pub use srpo_infer::rng;
+/// The VP-SDE schedule (from `srpo-infer`).
+pub use srpo_infer::vp;

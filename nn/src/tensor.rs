@@ -5,10 +5,10 @@
 //! contiguous column (LayerNorm and the per-sample losses read it in order). A Linear weight is
 //! `[out, in]`, PyTorch's shape, so `y = W x + b` is a plain product.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DVector;
 
-/// A dense f32 matrix, column-major.
-pub type Mat = DMatrix<f32>;
+/// A dense f32 matrix, column-major (`srpo-infer`'s, shared with the frozen nets).
+pub use srpo_infer::Mat;
 /// A dense f32 vector.
 pub type Vector = DVector<f32>;
 

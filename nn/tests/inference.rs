@@ -1,7 +1,9 @@
-//! The packed, allocation-free inference paths give what the training forward passes give.
+//! The packed, allocation-free inference paths (`srpo-infer`) give what the training forward
+//! passes give, and the plain weights round-trip the networks.
 
+use srpo_infer::nets::{MlpScratch, ScoreNetScratch};
 use srpo_model_format::{Activation, BehaviorSpec};
-use srpo_nn::nets::{Mlp, MlpScratch, PackedMlp, PackedScoreNet, ScoreNet, ScoreNetScratch};
+use srpo_nn::nets::{Mlp, ScoreNet};
 use srpo_nn::rng::Rng;
 use srpo_nn::tensor::Mat;
 
@@ -41,7 +43,7 @@ fn packed_score_net_equals_forward_with_repeated_time_and_state() {
     let net = small_score_net(&mut rng);
     let x = randn(a_dim, batch, &mut rng);
     let s: Vec<f32> = (0..s_dim).map(|_| rng.normal()).collect();
-    let packed = PackedScoreNet::new(&net);
+    let packed = net.pack();
     let mut scratch = ScoreNetScratch::new(&packed, batch);
     for t in [0.02f32, 0.37, 0.98] {
         let states = Mat::from_fn(s_dim, batch, |r, _| s[r]);
@@ -75,8 +77,27 @@ fn packed_mlp_equals_forward() {
         &mut rng,
     );
     let x = randn(9, 17, &mut rng);
-    let packed = PackedMlp::new(&net);
+    let packed = net.pack();
     let mut scratch = MlpScratch::new(&packed, 17);
     let expected = net.forward(&x);
     assert_close(packed.forward_into(&x, &mut scratch), &expected, "mlp");
+}
+
+#[test]
+fn plain_weights_round_trip_every_network() {
+    let mut rng = Rng::new(6);
+    let net = small_score_net(&mut rng);
+    assert_eq!(ScoreNet::from_weights(&net.to_weights()), net);
+    let critic = srpo_nn::nets::IqlCritic::init(
+        srpo_model_format::CriticSpec::default(),
+        S_DIM,
+        A_DIM,
+        &mut rng,
+    );
+    let c = critic
+        .to_component(S_DIM, A_DIM)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let back = srpo_nn::nets::IqlCritic::from_component(&c, S_DIM, A_DIM)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(back, critic);
 }

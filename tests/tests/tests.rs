@@ -1,5 +1,7 @@
 //! One integration-test binary (one link on a 2-core machine), a module per purpose.
 
+/// docs/ARCHITECTURE.md's crate map against `cargo metadata`.
+mod architecture;
 /// `srpo-bench` end to end: every policy kind in its markdown, JSON and PNG output.
 mod bench_cli;
 /// The C and C++ clients (scripts/build-c-examples.sh builds them): golden actions, bad

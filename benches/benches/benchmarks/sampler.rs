@@ -8,7 +8,7 @@ use criterion::{Criterion, criterion_group};
 use srpo_diffusion::model::{ActionValue, EpsModel, PackedTwinQ};
 use srpo_diffusion::{LearnedSampler, SamplerConfig, SamplerKind};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelInfo};
-use srpo_nn::nets::{IqlCritic, PackedScoreNet, ScoreNet, initial_model};
+use srpo_nn::nets::{IqlCritic, ScoreNet, initial_model};
 use srpo_nn::rng::Rng;
 use srpo_nn::tensor::Mat;
 
@@ -16,14 +16,9 @@ const DIMS: (usize, usize) = (17, 6);
 
 fn networks(c: &mut Criterion) {
     let mut rng = Rng::new(1);
-    let net = PackedScoreNet::new(&ScoreNet::init(
-        BehaviorSpec::default(),
-        DIMS.0,
-        DIMS.1,
-        &mut rng,
-    ));
+    let net = ScoreNet::init(BehaviorSpec::default(), DIMS.0, DIMS.1, &mut rng).pack();
     let critic = IqlCritic::init(CriticSpec::default(), DIMS.0, DIMS.1, &mut rng);
-    let twin = PackedTwinQ::new(&critic.q_target);
+    let twin = PackedTwinQ::new(&critic.q_target.to_weights());
     let obs: Vec<f32> = (0..DIMS.0).map(|_| rng.normal()).collect();
     let mut g = c.benchmark_group("sampler_networks");
     for n in [32usize, 64] {

@@ -5,7 +5,8 @@
 
 use rayon::prelude::*;
 use srpo_compute::Kernel;
-use srpo_compute::elementwise::{self, Elementwise};
+use srpo_compute::elementwise::{apply as apply_kernel, scale_by_derivative as derivative_kernel};
+use srpo_infer::ops::elementwise;
 use srpo_model_format::Activation;
 
 use crate::tensor::Mat;
@@ -48,24 +49,14 @@ pub fn activation_backward(act: Activation, x: &Mat, dy: &Mat) -> Mat {
     dx
 }
 
-/// The compute layer's name for `act`.
-fn elementwise(act: Activation) -> Elementwise {
-    match act {
-        Activation::Identity => Elementwise::Identity,
-        Activation::Relu => Elementwise::Relu,
-        Activation::Tanh => Elementwise::Tanh,
-        Activation::Mish => Elementwise::Mish,
-    }
-}
-
 /// `act` over a buffer.
 fn apply(act: Activation, x: &mut [f32]) {
-    elementwise::apply(Kernel::best(), elementwise(act), x);
+    apply_kernel(Kernel::best(), elementwise(act), x);
 }
 
 /// `g ⊙= act'(x)`.
 fn scale_by_derivative(act: Activation, g: &mut [f32], x: &[f32]) {
-    elementwise::scale_by_derivative(Kernel::best(), elementwise(act), g, x);
+    derivative_kernel(Kernel::best(), elementwise(act), g, x);
 }
 
 #[cfg(test)]

@@ -1,5 +1,7 @@
 //! Gaussian Fourier time features: `[sin(2π t W), cos(2π t W)]` with a fixed random `W`.
 
+use srpo_infer::ops::{fourier_into, fourier_phase};
+
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -30,12 +32,7 @@ impl GaussianFourier {
 
     /// The `2n` features of one time into `out` (sin first, then cos).
     pub fn forward_into(&self, t: f32, out: &mut [f32]) {
-        let n = self.w.len();
-        for (i, &w) in self.w.iter().enumerate() {
-            let u = phase(t, w);
-            out[i] = u.sin();
-            out[n + i] = u.cos();
-        }
+        fourier_into(&self.w, t, out);
     }
 
     /// d loss / d t for each time, given d loss / d features.
@@ -49,7 +46,7 @@ impl GaussianFourier {
                     .iter()
                     .enumerate()
                     .map(|(i, &w)| {
-                        let u = phase(tj, w);
+                        let u = fourier_phase(tj, w);
                         let du_dt = w * 2.0 * std::f32::consts::PI;
                         du_dt * (col[i] * u.cos() - col[n + i] * u.sin())
                     })
@@ -57,10 +54,4 @@ impl GaussianFourier {
             })
             .collect()
     }
-}
-
-/// `t · W · 2 · π` rounded in that order in f32, as upstream computes it (at |u| in the
-/// hundreds a different order changes sin/cos in the fifth digit).
-fn phase(t: f32, w: f32) -> f32 {
-    t * w * 2.0 * std::f32::consts::PI
 }

@@ -1,5 +1,8 @@
 //! `nn.LayerNorm` over the feature axis (each sample normalised on its own).
 
+use srpo_infer::ops::{LAYER_NORM_EPS, layer_norm_into, moments};
+use srpo_infer::weights::LayerNormWeights;
+
 use super::Param;
 use crate::tensor::Mat;
 
@@ -29,7 +32,7 @@ impl LayerNorm {
         LayerNorm {
             weight: Param::new(Mat::from_element(features, 1, 1.0)),
             bias: Param::new(Mat::zeros(features, 1)),
-            eps: 1e-5,
+            eps: LAYER_NORM_EPS,
         }
     }
 
@@ -39,9 +42,7 @@ impl LayerNorm {
         let mut xhat = x.clone();
         let mut inv_std = Vec::with_capacity(x.ncols());
         for mut col in xhat.column_iter_mut() {
-            let mean = lane_sum(col.as_slice(), |v| v) / n;
-            let var = lane_sum(col.as_slice(), |v| (v - mean) * (v - mean)) / n;
-            let is = 1.0 / (var + self.eps).sqrt();
+            let (mean, is) = moments(col.as_slice(), n, self.eps);
             for v in col.iter_mut() {
                 *v = (*v - mean) * is;
             }
@@ -61,17 +62,29 @@ impl LayerNorm {
     /// Normalises every column of `x` into `y` (same shape), keeping nothing for a backward
     /// pass; equal to [`LayerNorm::forward`]'s output.
     pub fn forward_into(&self, x: &Mat, y: &mut Mat) {
-        let n = x.nrows() as f32;
-        let g = self.weight.value.as_slice();
-        let b = self.bias.value.as_slice();
-        for (xc, mut yc) in x.column_iter().zip(y.column_iter_mut()) {
-            let mean = lane_sum(xc.as_slice(), |v| v) / n;
-            let var = lane_sum(xc.as_slice(), |v| (v - mean) * (v - mean)) / n;
-            let is = 1.0 / (var + self.eps).sqrt();
-            for (((y, x), g), b) in yc.iter_mut().zip(xc.iter()).zip(g).zip(b) {
-                *y = (*x - mean) * is * g + b;
-            }
+        layer_norm_into(
+            self.weight.value.as_slice(),
+            self.bias.value.as_slice(),
+            self.eps,
+            x,
+            y,
+        );
+    }
+
+    /// The affine parameters as plain weights.
+    pub fn to_weights(&self) -> LayerNormWeights {
+        LayerNormWeights {
+            weight: self.weight.value.as_slice().to_vec(),
+            bias: self.bias.value.as_slice().to_vec(),
         }
+    }
+
+    /// From plain weights (PyTorch's eps).
+    pub fn from_weights(w: &LayerNormWeights) -> Self {
+        let mut ln = LayerNorm::new(w.weight.len());
+        ln.weight.value.copy_from_slice(&w.weight);
+        ln.bias.value.copy_from_slice(&w.bias);
+        ln
     }
 
     /// Accumulates dγ, dβ and returns dx.
@@ -111,19 +124,4 @@ impl LayerNorm {
     pub fn params(&self) -> [&Param; 2] {
         [&self.weight, &self.bias]
     }
-}
-
-/// Σ f(x) with eight partial sums, so the loop vectorises (a single running sum is a chain of
-/// dependent adds); rounds differently from a sequential sum, within f32 precision.
-#[inline(always)]
-fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let chunks = x.chunks_exact(8);
-    let tail: f32 = chunks.remainder().iter().map(|v| f(*v)).sum();
-    for c in chunks {
-        for (a, v) in acc.iter_mut().zip(c) {
-            *a += f(*v);
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }

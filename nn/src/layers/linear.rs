@@ -34,6 +34,21 @@ impl Linear {
         }
     }
 
+    /// From plain weights.
+    pub fn from_weights(l: &srpo_infer::weights::Linear) -> Self {
+        Self::from_torch(l.out_dim, l.in_dim, &l.weight, &l.bias)
+    }
+
+    /// The current values as plain weights.
+    pub fn to_weights(&self) -> srpo_infer::weights::Linear {
+        srpo_infer::weights::Linear {
+            out_dim: self.out_dim(),
+            in_dim: self.in_dim(),
+            weight: self.torch_weight(),
+            bias: self.torch_bias(),
+        }
+    }
+
     /// The weight as PyTorch's row-major `[out, in]` buffer.
     pub fn torch_weight(&self) -> Vec<f32> {
         to_row_major(&self.w.value)

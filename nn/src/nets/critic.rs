@@ -4,6 +4,8 @@ use std::collections::BTreeMap;
 
 use srpo_model_format::{Activation, ComponentWeights, CriticSpec, Tensor, WeightsError};
 
+use srpo_infer::weights::{CriticWeights, TwinQWeights, critic_widths};
+
 use super::{LoadError, Mlp};
 use crate::layers::Param;
 use crate::rng::Rng;
@@ -31,6 +33,14 @@ impl TwinQ {
         let mut p = self.q1.params();
         p.extend(self.q2.params());
         p
+    }
+
+    /// The current values as plain weights.
+    pub fn to_weights(&self) -> TwinQWeights {
+        TwinQWeights {
+            q1: self.q1.to_weights(),
+            q2: self.q2.to_weights(),
+        }
     }
 
     /// `(q1, q2)` as `[1, batch]` rows for the critic input `[a; s]`.
@@ -64,7 +74,7 @@ impl IqlCritic {
     pub fn init(spec: CriticSpec, obs_dim: usize, act_dim: usize, rng: &mut Rng) -> Self {
         let mlp = |rng: &mut Rng, input| {
             Mlp::init(
-                &widths(&spec, input),
+                &critic_widths(&spec, input),
                 Activation::Relu,
                 Activation::Identity,
                 rng,
@@ -97,29 +107,27 @@ impl IqlCritic {
         obs_dim: usize,
         act_dim: usize,
     ) -> Result<Self, LoadError> {
-        let spec = *c.spec();
-        let t = c.tensors();
-        let load = |prefix: &str, input| {
-            Mlp::load(
-                t,
-                prefix,
-                &widths(&spec, input),
-                Activation::Relu,
-                Activation::Identity,
-            )
+        let w = CriticWeights::from_component(c, obs_dim, act_dim)?;
+        let twin = |t: &TwinQWeights| TwinQ {
+            q1: Mlp::from_weights(&t.q1),
+            q2: Mlp::from_weights(&t.q2),
         };
         Ok(IqlCritic {
-            q: TwinQ {
-                q1: load("q0.q1.", act_dim + obs_dim)?,
-                q2: load("q0.q2.", act_dim + obs_dim)?,
-            },
-            q_target: TwinQ {
-                q1: load("q0_target.q1.", act_dim + obs_dim)?,
-                q2: load("q0_target.q2.", act_dim + obs_dim)?,
-            },
-            v: load("vf.v.", obs_dim)?,
-            spec,
+            q: twin(&w.q),
+            q_target: twin(&w.q_target),
+            v: Mlp::from_weights(&w.v),
+            spec: w.spec,
         })
+    }
+
+    /// The current values as plain weights.
+    pub fn to_weights(&self) -> CriticWeights {
+        CriticWeights {
+            spec: self.spec,
+            q: self.q.to_weights(),
+            q_target: self.q_target.to_weights(),
+            v: self.v.to_weights(),
+        }
     }
 
     /// The critic as a model file's `critic` component, for observation and action widths
@@ -135,20 +143,6 @@ impl IqlCritic {
 
     /// The tensors under upstream names (without the `critic.` prefix).
     pub fn to_tensors(&self) -> BTreeMap<String, Tensor> {
-        let mut out = BTreeMap::new();
-        self.q.q1.store(&mut out, "q0.q1.");
-        self.q.q2.store(&mut out, "q0.q2.");
-        self.q_target.q1.store(&mut out, "q0_target.q1.");
-        self.q_target.q2.store(&mut out, "q0_target.q2.");
-        self.v.store(&mut out, "vf.v.");
-        out
+        self.to_weights().to_tensors()
     }
-}
-
-/// Widths of one critic network: input, `layers` × hidden, 1.
-fn widths(spec: &CriticSpec, input: usize) -> Vec<usize> {
-    let mut d = vec![input];
-    d.extend(std::iter::repeat_n(spec.hidden, spec.layers));
-    d.push(1);
-    d
 }

@@ -3,11 +3,12 @@
 
 use std::collections::BTreeMap;
 
-use srpo_model_format::{Activation, Linear as LinearWeights, PolicyWeights, Tensor};
+use srpo_infer::nets::PackedMlp;
+use srpo_infer::weights::MlpWeights;
+use srpo_model_format::{Activation, PolicyWeights, Tensor};
 
-use super::{LoadError, load_linear, store_linear};
-use crate::layers::{Linear, Param, activation_backward, activation_forward, activation_in_place};
-use crate::packed::PackedLinear;
+use super::LoadError;
+use crate::layers::{Linear, Param, activation_backward, activation_forward};
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -31,68 +32,6 @@ pub struct MlpTape {
     pre: Vec<Mat>,
     /// The network's output.
     pub output: Mat,
-}
-
-/// A frozen [`Mlp`], its layers packed for inference.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PackedMlp {
-    layers: Vec<PackedLinear>,
-    activation: Activation,
-    output_activation: Activation,
-}
-
-/// Every layer's output buffer for [`PackedMlp::forward_into`] at one batch size.
-#[derive(Debug, Clone)]
-pub struct MlpScratch {
-    outputs: Vec<Mat>,
-}
-
-impl MlpScratch {
-    /// Buffers for `net` at `batch` columns.
-    pub fn new(net: &PackedMlp, batch: usize) -> Self {
-        MlpScratch {
-            outputs: net
-                .layers
-                .iter()
-                .map(|l| Mat::zeros(l.out_dim(), batch))
-                .collect(),
-        }
-    }
-}
-
-impl PackedMlp {
-    /// Packs `net`'s current weights.
-    pub fn new(net: &Mlp) -> Self {
-        PackedMlp {
-            layers: net.layers.iter().map(PackedLinear::new).collect(),
-            activation: net.activation,
-            output_activation: net.output_activation,
-        }
-    }
-
-    /// Input width.
-    pub fn in_dim(&self) -> usize {
-        self.layers.first().map_or(0, PackedLinear::in_dim)
-    }
-
-    /// Output for a `[in, batch]` input into preallocated buffers; nothing is allocated.
-    /// Equal to [`Mlp::forward`] up to summation rounding.
-    pub fn forward_into<'s>(&self, x: &Mat, scratch: &'s mut MlpScratch) -> &'s Mat {
-        let outs = &mut scratch.outputs;
-        let last = self.layers.len() - 1;
-        for (i, l) in self.layers.iter().enumerate() {
-            let (done, rest) = outs.split_at_mut(i);
-            let input = if i == 0 { x } else { &done[i - 1] };
-            l.forward_into(input, &mut rest[0]);
-            let act = if i == last {
-                self.output_activation
-            } else {
-                self.activation
-            };
-            activation_in_place(act, &mut rest[0]);
-        }
-        &outs[last]
-    }
 }
 
 impl Mlp {
@@ -194,39 +133,42 @@ impl Mlp {
         activation: Activation,
         output_activation: Activation,
     ) -> Result<Self, LoadError> {
-        let layers = dims
-            .windows(2)
-            .enumerate()
-            .map(|(i, d)| load_linear(t, &format!("{prefix}{}", 2 * i), d[1], d[0]))
-            .collect::<Result<_, _>>()?;
-        Ok(Mlp {
-            layers,
-            activation,
-            output_activation,
-        })
+        let w = MlpWeights::load(t, prefix, dims, activation, output_activation)?;
+        Ok(Self::from_weights(&w))
     }
 
     /// Writes `{prefix}{0,2,..}.weight/bias`.
     pub fn store(&self, out: &mut BTreeMap<String, Tensor>, prefix: &str) {
-        for (i, l) in self.layers.iter().enumerate() {
-            store_linear(out, &format!("{prefix}{}", 2 * i), l);
+        self.to_weights().store(out, prefix);
+    }
+
+    /// From plain weights.
+    pub fn from_weights(w: &MlpWeights) -> Self {
+        Mlp {
+            layers: w.layers.iter().map(Linear::from_weights).collect(),
+            activation: w.activation,
+            output_activation: w.output_activation,
         }
+    }
+
+    /// The current values as plain weights.
+    pub fn to_weights(&self) -> MlpWeights {
+        MlpWeights {
+            layers: self.layers.iter().map(Linear::to_weights).collect(),
+            activation: self.activation,
+            output_activation: self.output_activation,
+        }
+    }
+
+    /// The network frozen and packed for inference.
+    pub fn pack(&self) -> PackedMlp {
+        PackedMlp::new(&self.to_weights())
     }
 
     /// The network as a servable policy's weights (no observation normalisation).
     pub fn to_policy_weights(&self) -> Result<PolicyWeights, srpo_model_format::WeightsError> {
-        let layers = self
-            .layers
-            .iter()
-            .map(|l| LinearWeights {
-                out_dim: l.out_dim(),
-                in_dim: l.in_dim(),
-                weight: l.torch_weight(),
-                bias: l.torch_bias(),
-            })
-            .collect();
         PolicyWeights::new(
-            layers,
+            self.to_weights().layers,
             self.activation,
             self.output_activation,
             None,
@@ -238,11 +180,7 @@ impl Mlp {
     /// part of the MLP and is dropped).
     pub fn from_policy_weights(p: &PolicyWeights) -> Self {
         Mlp {
-            layers: p
-                .layers()
-                .iter()
-                .map(|l| Linear::from_torch(l.out_dim, l.in_dim, &l.weight, &l.bias))
-                .collect(),
+            layers: p.layers().iter().map(Linear::from_weights).collect(),
             activation: p.activation(),
             output_activation: p.output_activation(),
         }

@@ -6,16 +6,12 @@ mod mlp;
 mod score_net;
 
 pub use critic::{IqlCritic, TwinQ};
-pub use mlp::{Mlp, MlpScratch, MlpTape, PackedMlp};
-pub use score_net::{PackedScoreNet, ScoreNet, ScoreNetScratch, ScoreNetTape};
+pub use mlp::{Mlp, MlpTape};
+pub use score_net::{ScoreNet, ScoreNetTape};
+pub use srpo_infer::weights::LoadError;
 
-use std::collections::BTreeMap;
+use srpo_model_format::{Activation, BehaviorSpec, CriticSpec, ModelFile, ModelInfo, WeightsError};
 
-use srpo_model_format::{
-    Activation, BehaviorSpec, CriticSpec, ModelFile, ModelInfo, Tensor, WeightsError,
-};
-
-use crate::layers::Linear;
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -55,59 +51,15 @@ impl NoisePredictor for ScoreNet {
     }
 }
 
-/// Why a state_dict does not fit a network.
-#[derive(Debug, thiserror::Error)]
-#[error("tensor `{name}`: {reason}")]
-pub struct LoadError {
-    /// The tensor (full name).
-    pub name: String,
-    /// What is wrong.
-    pub reason: String,
-}
-
-/// Reads `{name}.weight` / `{name}.bias` as a Linear of the given shape.
-pub(crate) fn load_linear(
-    t: &BTreeMap<String, Tensor>,
-    name: &str,
-    out_dim: usize,
-    in_dim: usize,
-) -> Result<Linear, LoadError> {
-    let w = tensor(t, &format!("{name}.weight"), &[out_dim, in_dim])?;
-    let b = tensor(t, &format!("{name}.bias"), &[out_dim])?;
-    Ok(Linear::from_torch(out_dim, in_dim, &w.data, &b.data))
-}
-
-/// Looks a tensor up and checks its shape.
-pub(crate) fn tensor<'a>(
-    t: &'a BTreeMap<String, Tensor>,
-    name: &str,
-    shape: &[usize],
-) -> Result<&'a Tensor, LoadError> {
-    let err = |reason: String| LoadError {
-        name: name.to_string(),
-        reason,
-    };
-    let x = t.get(name).ok_or_else(|| err("missing".into()))?;
-    if x.shape != shape || x.data.len() != shape.iter().product::<usize>() {
-        return Err(err(format!("shape {:?}, expected {shape:?}", x.shape)));
+impl NoisePredictor for crate::mixture::GaussianMixture {
+    fn predict_noise(&self, x_t: &Mat, t: &[f32], _s: &Mat) -> Mat {
+        let mut out = Mat::zeros(x_t.nrows(), x_t.ncols());
+        for (j, &tj) in t.iter().enumerate() {
+            let x: Vec<f64> = x_t.column(j).iter().map(|v| f64::from(*v)).collect();
+            for (i, e) in self.eps(&x, f64::from(tj)).into_iter().enumerate() {
+                out[(i, j)] = e as f32;
+            }
+        }
+        out
     }
-    Ok(x)
-}
-
-/// Writes a Linear as `{name}.weight` / `{name}.bias`.
-pub(crate) fn store_linear(out: &mut BTreeMap<String, Tensor>, name: &str, l: &Linear) {
-    out.insert(
-        format!("{name}.weight"),
-        Tensor {
-            shape: vec![l.out_dim(), l.in_dim()],
-            data: l.torch_weight(),
-        },
-    );
-    out.insert(
-        format!("{name}.bias"),
-        Tensor {
-            shape: vec![l.out_dim()],
-            data: l.torch_bias(),
-        },
-    );
 }

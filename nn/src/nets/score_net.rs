@@ -8,12 +8,14 @@ use std::collections::BTreeMap;
 
 use srpo_model_format::{Activation, BehaviorSpec, ComponentWeights, Tensor, WeightsError};
 
-use super::{LoadError, load_linear, store_linear, tensor};
+use srpo_infer::nets::PackedScoreNet;
+use srpo_infer::weights::{BlockWeights, ScoreNetWeights};
+
+use super::LoadError;
 use crate::layers::{
     Dropout, GaussianFourier, LayerNorm, LayerNormCache, Linear, Param, activation_backward,
     activation_forward, activation_in_place,
 };
-use crate::packed::PackedLinear;
 use crate::rng::Rng;
 use crate::tensor::{Mat, vstack};
 
@@ -65,128 +67,6 @@ struct BlockTape {
     ln_out: Mat,
     f1: Mat,
     g: Mat,
-}
-
-/// A frozen [`ScoreNet`] in evaluation mode, its layers packed for inference: what a
-/// diffusion sampler evaluates on its N candidates, at one time and one state.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PackedScoreNet {
-    spec: BehaviorSpec,
-    obs_dim: usize,
-    act_dim: usize,
-    embed: GaussianFourier,
-    cond0: PackedLinear,
-    cond2: PackedLinear,
-    fc: PackedLinear,
-    blocks: Vec<(LayerNorm, PackedLinear, PackedLinear)>,
-    out_fc: PackedLinear,
-}
-
-/// Buffers for [`PackedScoreNet::forward_into`] at one batch size.
-#[derive(Debug, Clone)]
-pub struct ScoreNetScratch {
-    emb: Mat,
-    c1: Mat,
-    temb: Mat,
-    input: Mat,
-    h: Mat,
-    ln: Mat,
-    f1: Mat,
-    output: Mat,
-}
-
-impl ScoreNetScratch {
-    /// Buffers for `net` at `batch` columns.
-    pub fn new(net: &PackedScoreNet, batch: usize) -> Self {
-        let (s, a) = (net.spec, net.act_dim);
-        ScoreNetScratch {
-            emb: Mat::zeros(2 * s.fourier, 1),
-            c1: Mat::zeros(s.cond, 1),
-            temb: Mat::zeros(s.cond, 1),
-            input: Mat::zeros(a + net.obs_dim + s.cond, batch),
-            h: Mat::zeros(s.hidden, batch),
-            ln: Mat::zeros(s.hidden, batch),
-            f1: Mat::zeros(s.ff, batch),
-            output: Mat::zeros(a, batch),
-        }
-    }
-
-    /// The batch size the buffers hold.
-    pub fn batch(&self) -> usize {
-        self.h.ncols()
-    }
-}
-
-impl PackedScoreNet {
-    /// Packs `net`'s current weights (the unused `residual` layers are left out).
-    pub fn new(net: &ScoreNet) -> Self {
-        PackedScoreNet {
-            spec: net.spec,
-            obs_dim: net.obs_dim,
-            act_dim: net.act_dim,
-            embed: net.embed.clone(),
-            cond0: PackedLinear::new(&net.cond0),
-            cond2: PackedLinear::new(&net.cond2),
-            fc: PackedLinear::new(&net.fc),
-            blocks: net
-                .blocks
-                .iter()
-                .map(|b| {
-                    (
-                        b.layer_norm.clone(),
-                        PackedLinear::new(&b.fc1),
-                        PackedLinear::new(&b.fc2),
-                    )
-                })
-                .collect(),
-            out_fc: PackedLinear::new(&net.out_fc),
-        }
-    }
-
-    /// Observation width.
-    pub fn obs_dim(&self) -> usize {
-        self.obs_dim
-    }
-
-    /// Action width.
-    pub fn act_dim(&self) -> usize {
-        self.act_dim
-    }
-
-    /// ε̂ for `x_t [act, B]` at one time `t` and one state `s [obs]` shared by every column,
-    /// into preallocated buffers: nothing is allocated. Equal to [`ScoreNet::forward`] with
-    /// `t` and `s` repeated, up to summation rounding.
-    pub fn forward_into<'s>(
-        &self,
-        x_t: &Mat,
-        t: f32,
-        s: &[f32],
-        scratch: &'s mut ScoreNetScratch,
-    ) -> &'s Mat {
-        let w = &mut *scratch;
-        self.embed.forward_into(t, w.emb.as_mut_slice());
-        // the time embedding is the same for every column: one column's worth of work
-        self.cond0.forward_into(&w.emb, &mut w.c1);
-        activation_in_place(MISH, &mut w.c1);
-        self.cond2.forward_into(&w.c1, &mut w.temb);
-        let (a, o) = (self.act_dim, self.obs_dim);
-        for (j, mut col) in w.input.column_iter_mut().enumerate() {
-            let col = col.as_mut_slice();
-            col[..a].copy_from_slice(x_t.column(j).as_slice());
-            col[a..a + o].copy_from_slice(s);
-            col[a + o..].copy_from_slice(w.temb.as_slice());
-        }
-        self.fc.forward_into(&w.input, &mut w.h);
-        for (ln, fc1, fc2) in &self.blocks {
-            ln.forward_into(&w.h, &mut w.ln);
-            fc1.forward_into(&w.ln, &mut w.f1);
-            activation_in_place(MISH, &mut w.f1);
-            fc2.forward_add(&w.f1, &mut w.h);
-        }
-        activation_in_place(MISH, &mut w.h);
-        self.out_fc.forward_into(&w.h, &mut w.output);
-        &w.output
-    }
 }
 
 impl ScoreNet {
@@ -381,41 +261,65 @@ impl ScoreNet {
         obs_dim: usize,
         act_dim: usize,
     ) -> Result<Self, LoadError> {
-        let spec = *c.spec();
-        let t = c.tensors();
-        let (h, cd) = (spec.hidden, spec.cond);
-        let w = tensor(t, "embed.0.W", &[spec.fourier])?;
-        let mut blocks = Vec::with_capacity(spec.blocks);
-        for i in 0..spec.blocks {
-            let p = format!("main.blocks.{i}.");
-            let mut layer_norm = LayerNorm::new(h);
-            layer_norm
-                .weight
-                .value
-                .copy_from_slice(&tensor(t, &format!("{p}layer_norm.weight"), &[h])?.data);
-            layer_norm
-                .bias
-                .value
-                .copy_from_slice(&tensor(t, &format!("{p}layer_norm.bias"), &[h])?.data);
-            blocks.push(Block {
-                layer_norm,
-                fc1: load_linear(t, &format!("{p}fc1"), spec.ff, h)?,
-                fc2: load_linear(t, &format!("{p}fc2"), h, spec.ff)?,
-                residual: load_linear(t, &format!("{p}residual"), h, h)?,
-            });
-        }
-        Ok(ScoreNet {
-            spec,
-            obs_dim,
-            act_dim,
-            embed: GaussianFourier { w: w.data.clone() },
-            cond0: load_linear(t, "cond_model.0", cd, 2 * spec.fourier)?,
-            cond2: load_linear(t, "cond_model.2", cd, cd)?,
-            fc: load_linear(t, "main.fc", h, act_dim + obs_dim + cd)?,
-            blocks,
-            out_fc: load_linear(t, "main.out_fc", act_dim, h)?,
+        Ok(Self::from_weights(&ScoreNetWeights::from_component(
+            c, obs_dim, act_dim,
+        )?))
+    }
+
+    /// From plain weights.
+    pub fn from_weights(w: &ScoreNetWeights) -> Self {
+        ScoreNet {
+            spec: w.spec,
+            obs_dim: w.obs_dim,
+            act_dim: w.act_dim,
+            embed: GaussianFourier {
+                w: w.fourier.clone(),
+            },
+            cond0: Linear::from_weights(&w.cond0),
+            cond2: Linear::from_weights(&w.cond2),
+            fc: Linear::from_weights(&w.fc),
+            blocks: w
+                .blocks
+                .iter()
+                .map(|b| Block {
+                    layer_norm: LayerNorm::from_weights(&b.layer_norm),
+                    fc1: Linear::from_weights(&b.fc1),
+                    fc2: Linear::from_weights(&b.fc2),
+                    residual: Linear::from_weights(&b.residual),
+                })
+                .collect(),
+            out_fc: Linear::from_weights(&w.out_fc),
             dropout: Dropout { p: 0.1 },
-        })
+        }
+    }
+
+    /// The current values as plain weights.
+    pub fn to_weights(&self) -> ScoreNetWeights {
+        ScoreNetWeights {
+            spec: self.spec,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            fourier: self.embed.w.clone(),
+            cond0: self.cond0.to_weights(),
+            cond2: self.cond2.to_weights(),
+            fc: self.fc.to_weights(),
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| BlockWeights {
+                    layer_norm: b.layer_norm.to_weights(),
+                    fc1: b.fc1.to_weights(),
+                    fc2: b.fc2.to_weights(),
+                    residual: b.residual.to_weights(),
+                })
+                .collect(),
+            out_fc: self.out_fc.to_weights(),
+        }
+    }
+
+    /// The network in evaluation mode, frozen and packed for inference.
+    pub fn pack(&self) -> PackedScoreNet {
+        PackedScoreNet::new(&self.to_weights())
     }
 
     /// The network as a model file's `behavior` component.
@@ -426,36 +330,6 @@ impl ScoreNet {
 
     /// The tensors under upstream names (without the `diffusion_behavior.` prefix).
     pub fn to_tensors(&self) -> BTreeMap<String, Tensor> {
-        let mut out = BTreeMap::new();
-        out.insert(
-            "embed.0.W".into(),
-            Tensor {
-                shape: vec![self.embed.w.len()],
-                data: self.embed.w.clone(),
-            },
-        );
-        store_linear(&mut out, "cond_model.0", &self.cond0);
-        store_linear(&mut out, "cond_model.2", &self.cond2);
-        store_linear(&mut out, "main.fc", &self.fc);
-        for (i, b) in self.blocks.iter().enumerate() {
-            let p = format!("main.blocks.{i}.");
-            for (name, v) in [
-                ("weight", &b.layer_norm.weight),
-                ("bias", &b.layer_norm.bias),
-            ] {
-                out.insert(
-                    format!("{p}layer_norm.{name}"),
-                    Tensor {
-                        shape: vec![v.value.nrows()],
-                        data: v.value.as_slice().to_vec(),
-                    },
-                );
-            }
-            store_linear(&mut out, &format!("{p}fc1"), &b.fc1);
-            store_linear(&mut out, &format!("{p}fc2"), &b.fc2);
-            store_linear(&mut out, &format!("{p}residual"), &b.residual);
-        }
-        store_linear(&mut out, "main.out_fc", &self.out_fc);
-        out
+        self.to_weights().to_tensors()
     }
 }

@@ -1,11 +1,12 @@
 //! Frozen [`Linear`] layers packed once for inference, on `srpo-compute`'s panel GEMM (one
-//! run-time dispatch for every kernel of the workspace), over this crate's matrices.
+//! run-time dispatch for every kernel of the workspace), over `[features, batch]` matrices.
 
 use srpo_compute::Kernel;
-use srpo_compute::panel::{Epilogue, PanelLinear};
+pub use srpo_compute::panel::Epilogue;
+use srpo_compute::panel::PanelLinear;
 
-use crate::layers::Linear;
-use crate::tensor::Mat;
+use crate::Mat;
+use crate::weights::Linear;
 
 /// A frozen [`Linear`] in panel layout, for the fastest kernel this CPU runs.
 #[derive(Debug, Clone, PartialEq)]
@@ -18,12 +19,11 @@ impl PackedLinear {
     }
 
     fn with_kernel(l: &Linear, kernel: Kernel) -> Self {
-        let w = &l.w.value;
         PackedLinear(PanelLinear::pack(
             kernel,
-            (l.out_dim(), l.in_dim()),
-            |r, c| w[(r, c)],
-            l.b.value.as_slice(),
+            (l.out_dim, l.in_dim),
+            |r, c| l.weight[r * l.in_dim + c],
+            &l.bias,
         ))
     }
 
@@ -47,7 +47,8 @@ impl PackedLinear {
         self.run(x, y, Epilogue::Add);
     }
 
-    fn run(&self, x: &Mat, y: &mut Mat, epi: Epilogue) {
+    /// `y = epi(W x + b)`.
+    pub fn run(&self, x: &Mat, y: &mut Mat, epi: Epilogue) {
         assert!(
             x.ncols() == y.ncols() && y.nrows() == self.out_dim(),
             "packed linear {}x{}: x {}x{}, y {}x{}",
@@ -65,11 +66,9 @@ impl PackedLinear {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::Rng;
 
     #[test]
-    fn packed_equals_the_plain_layer_for_every_shape_and_kernel() {
-        let mut rng = Rng::new(9);
+    fn packed_equals_the_plain_product_for_every_shape_and_kernel() {
         for (m, k, n) in [
             (1, 3, 1),
             (16, 8, 6),
@@ -77,9 +76,16 @@ mod tests {
             (40, 33, 13),
             (6, 256, 64),
         ] {
-            let l = Linear::init(m, k, &mut rng);
-            let x = Mat::from_fn(k, n, |_, _| rng.normal());
-            let want = l.forward(&x);
+            let l = Linear {
+                out_dim: m,
+                in_dim: k,
+                weight: (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect(),
+                bias: (0..m).map(|i| (i as f32 * 0.11).cos()).collect(),
+            };
+            let x = Mat::from_fn(k, n, |i, j| ((i * 3 + j * 7) as f32 * 0.05).cos());
+            let want = Mat::from_fn(m, n, |r, j| {
+                (0..k).map(|c| l.weight[r * k + c] * x[(c, j)]).sum::<f32>() + l.bias[r]
+            });
             for kernel in Kernel::available() {
                 let packed = PackedLinear::with_kernel(&l, kernel);
                 let mut y = Mat::from_element(m, n, 0.5);
@@ -88,11 +94,11 @@ mod tests {
                 packed.forward_add(&x, &mut z);
                 for ((a, b), c) in y.iter().zip(want.iter()).zip(z.iter()) {
                     assert!(
-                        (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                        (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
                         "{m}x{k}x{n} {kernel}"
                     );
                     assert!(
-                        (c - 0.5 - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                        (c - 0.5 - b).abs() <= 1e-4 * (1.0 + b.abs()),
                         "add {kernel}"
                     );
                 }

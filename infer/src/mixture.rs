@@ -4,8 +4,6 @@
 //! posterior responsibilities. Used to test SRPO's gradient and the diffusion samplers
 //! without a trained network. The state is ignored.
 
-use crate::nets::NoisePredictor;
-use crate::tensor::Mat;
 use crate::vp::VpSchedule;
 
 /// An isotropic Gaussian mixture over actions.
@@ -48,18 +46,5 @@ impl GaussianMixture {
                     / var
             })
             .collect()
-    }
-}
-
-impl NoisePredictor for GaussianMixture {
-    fn predict_noise(&self, x_t: &Mat, t: &[f32], _s: &Mat) -> Mat {
-        let mut out = Mat::zeros(x_t.nrows(), x_t.ncols());
-        for (j, &tj) in t.iter().enumerate() {
-            let x: Vec<f64> = x_t.column(j).iter().map(|v| f64::from(*v)).collect();
-            for (i, e) in self.eps(&x, f64::from(tj)).into_iter().enumerate() {
-                out[(i, j)] = e as f32;
-            }
-        }
-        out
     }
 }
