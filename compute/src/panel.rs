@@ -135,19 +135,24 @@ macro_rules! panel_kernel {
             n: usize,
             epi: $crate::panel::Epilogue,
         ) {
+            // the inputs spread evenly over the fewest tiles: a narrow tile has too few
+            // independent accumulators to hide the FMA latency (8 inputs as 6 + 2 took as
+            // long as 6 + 4), so 8 runs as 4 + 4
+            let tiles = n.div_ceil($nr);
             for p in 0..l.out_dim.div_ceil(MR) {
                 let mut j = 0;
-                while j + $nr <= n {
-                    // SAFETY: j + NR <= n inputs, panel p < the panel count (caller's contract)
-                    unsafe { panel_tile::<$nr>(l, x, y, p, j, epi) };
-                    j += $nr;
-                }
-                // SAFETY: as above, for the remaining n − j < NR inputs
-                unsafe {
-                    match n - j {
-                        $($rem => panel_tile::<$rem>(l, x, y, p, j, epi),)*
-                        _ => {}
+                for t in 0..tiles {
+                    let c = n / tiles + usize::from(t < n % tiles);
+                    // SAFETY: j + c <= n inputs (the tiles' widths sum to n), panel p < the
+                    // panel count (caller's contract), c <= NR
+                    unsafe {
+                        match c {
+                            $nr => panel_tile::<$nr>(l, x, y, p, j, epi),
+                            $($rem => panel_tile::<$rem>(l, x, y, p, j, epi),)*
+                            _ => {}
+                        }
                     }
+                    j += c;
                 }
             }
         }

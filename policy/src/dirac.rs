@@ -37,6 +37,11 @@ pub enum ActError {
     },
 }
 
+/// Batches smaller than this run row by row: the mat-vec skips the zeros a ReLU leaves, which
+/// beats loading each weight once for two rows (criterion, AVX2: 2 rows as a GEMM took
+/// 2.5× one row, 4 rows 2.7×).
+const BATCH_GEMM_MIN: usize = 3;
+
 /// Working memory for one forward pass at a time; reused across calls without allocating
 /// (a batch larger than any before grows it once).
 #[derive(Debug, Default, Clone)]
@@ -225,8 +230,8 @@ impl Policy {
     }
 
     /// Forward passes for a batch with caller-owned scratch: one product of the batch with
-    /// each layer (a single observation takes [`Policy::act`]'s path). Equal to `act` row by
-    /// row up to the order of summation.
+    /// each layer (one or two observations take [`Policy::act`]'s path). Equal to `act` row
+    /// by row up to the order of summation.
     pub fn act_batch_with(
         &self,
         scratch: &mut Scratch,
@@ -246,9 +251,14 @@ impl Policy {
                 found: actions.len(),
             });
         }
-        if n == 1 {
+        if n < BATCH_GEMM_MIN {
             scratch.fit(self);
-            self.forward(scratch, obs, actions);
+            for (o, a) in obs
+                .chunks_exact(self.obs_dim)
+                .zip(actions.chunks_exact_mut(self.act_dim))
+            {
+                self.forward(scratch, o, a);
+            }
         } else {
             scratch.fit_rows(self, n);
             self.forward_batch(scratch, obs, actions, n);

@@ -43,7 +43,7 @@ fn forward(c: &mut Criterion) {
     let p = Policy::new(&w);
     let mut s = Scratch::for_policy(&p);
     let mut g = c.benchmark_group("forward_dirac_17x256x256x6_batch");
-    for n in [1usize, 2, 4, 8, 64] {
+    for n in [1usize, 2, 3, 4, 8, 16, 64] {
         let obs = rng.vec(17 * n, 1.0);
         let mut actions = vec![0.0f32; 6 * n];
         g.throughput(criterion::Throughput::Elements(n as u64));
