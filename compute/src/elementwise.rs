@@ -58,7 +58,7 @@ pub fn scale_by_derivative(kernel: Kernel, f: Elementwise, g: &mut [f32], x: &[f
     }
 }
 
-/// The element-wise loops compiled with a kernel's features (see [`crate::simd`]).
+/// The element-wise loops compiled with a kernel's features (see `simd`).
 #[cfg(target_arch = "x86_64")]
 macro_rules! elementwise_kernel {
     ($(#[$attr:meta])*) => {

@@ -8,7 +8,7 @@
 //!    packing put contiguous (input-major), so the weights stream through once.
 //!
 //! The algorithm is written once, in the `matvec_kernel!` macro, and instantiated per
-//! instruction set in [`crate::simd`].
+//! instruction set in `simd`.
 
 use crate::Kernel;
 

@@ -9,7 +9,7 @@
 //! `MR × NR` outputs in registers over the whole input width, starting from the bias.
 //!
 //! The algorithm is written once, in `panel_kernel!`, and instantiated per instruction set in
-//! [`crate::simd`] (`NR` = 12 for AVX-512's 32 registers, 6 for AVX2's 16, 4 portable).
+//! `simd` (`NR` = 12 for AVX-512's 32 registers, 6 for AVX2's 16, 4 portable).
 
 use crate::Kernel;
 
@@ -118,7 +118,7 @@ impl PanelLinear {
 }
 
 /// The panel algorithm for `NR`-input tiles (`$rem`: every remainder width `1..NR`), with the
-/// vector operations in scope (see [`crate::simd`]); the attributes apply to every function.
+/// vector operations in scope (see `simd`); the attributes apply to every function.
 macro_rules! panel_kernel {
     ($nr:literal; [$($rem:literal),*]; $(#[$attr:meta])*) => {
         /// Output rows per panel: two vectors.

@@ -42,7 +42,7 @@ pub fn fma_gflops(kernel: Kernel, threads: usize, iters: u64) -> f64 {
     threads.max(1) as f64 * iters as f64 * flops_per_iter(kernel) / secs / 1e9
 }
 
-/// The FMA loop, with the vector operations in scope (see [`crate::simd`]).
+/// The FMA loop, with the vector operations in scope (see `simd`).
 macro_rules! peak_kernel {
     ($(#[$attr:meta])*) => {
         /// `iters` rounds of `CHAINS` independent FMAs; returns a value that depends on all of them.

@@ -2,7 +2,9 @@
 //! instantiated over them: one module per [`Kernel`](crate::Kernel), each a set of
 //! `unsafe fn`s (`zero`, `splat`, `load`, `store`, `fma`, `add`, `max0` on the vector type `V`
 //! of `W` lanes) followed by the kernel macros of [`matvec`](crate::matvec),
-//! [`panel`](crate::panel) and [`peak`](crate::peak).
+//! [`panel`](crate::panel) and [`peak`](crate::peak); the x86 modules also compile the
+//! [`elementwise`](crate::elementwise) loops with their features (the portable build calls
+//! them directly).
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2;
