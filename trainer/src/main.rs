@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 /// Training allocates and frees megabyte-sized matrices every step; glibc returns them to the
 /// kernel and page-faults them back (a third of a behaviour step in perf), mimalloc purges them
-/// after 10 ms (still a tenth); jemalloc keeps freed pages for seconds, so every step reuses
-/// the previous step's.
+/// after 10 ms (still a tenth); jemalloc, with the options compiled in by `.cargo/config.toml`
+/// (no oversize arena, no decay), keeps them, so every step reuses the previous step's.
 #[global_allocator]
 static ALLOC: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 use std::process::ExitCode;
