@@ -53,7 +53,8 @@ impl MatVecLayer {
     /// fused into the store if `relu`.
     ///
     /// # Panics
-    /// If the lengths do not match the dimensions (a programming error).
+    /// If the lengths do not match the dimensions, or the CPU does not run `kernel` (both
+    /// programming errors).
     pub fn pack(
         kernel: Kernel,
         (out_dim, in_dim): (usize, usize),
@@ -66,6 +67,11 @@ impl MatVecLayer {
             "matvec pack: {} weights and {} biases for {out_dim}x{in_dim}",
             weight.len(),
             bias.len()
+        );
+        // checked here, once, so that `run` (every request, every layer) need not
+        assert!(
+            kernel.is_available(),
+            "matvec pack: {kernel} not on this CPU"
         );
         let lanes = kernel.lanes();
         let out_pad = out_dim.div_ceil(lanes) * lanes;
@@ -153,22 +159,16 @@ impl MatVecLayer {
     ///
     /// # Panics
     /// If `x.len() != in_dim`, `nz.len() < in_dim` or `out.len() < out_pad`, so that no
-    /// kernel can read or write out of bounds, or if the layer was packed for a kernel this
-    /// CPU does not run.
+    /// kernel can read or write out of bounds.
     pub fn run(&self, x: &[f32], nz: &mut [u32], out: &mut [f32]) {
         assert!(
             x.len() == self.in_dim && nz.len() >= self.in_dim && out.len() >= self.out_pad,
             "matvec: buffer sizes do not match the packed layer"
         );
-        assert!(
-            self.kernel.is_available(),
-            "matvec: {} not on this CPU",
-            self.kernel
-        );
         let n = nonzero_indices(x, nz);
         let idx = &nz[..n];
         match self.kernel {
-            // SAFETY: the CPU runs the kernel (asserted above); sizes are asserted above.
+            // SAFETY: the CPU runs the kernel (checked once, in `pack`); sizes asserted above.
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx512 => unsafe { crate::simd::avx512::matvec(self, x, idx, out) },
             // SAFETY: as above.

@@ -40,7 +40,8 @@ impl PanelLinear {
     /// Packs the `out_dim × in_dim` weights `w(row, col)` and `bias` for `kernel`.
     ///
     /// # Panics
-    /// If `bias.len() != out_dim` (a programming error).
+    /// If `bias.len() != out_dim`, or the CPU does not run `kernel` (both programming
+    /// errors).
     pub fn pack(
         kernel: Kernel,
         (out_dim, in_dim): (usize, usize),
@@ -48,6 +49,11 @@ impl PanelLinear {
         bias: &[f32],
     ) -> Self {
         assert_eq!(bias.len(), out_dim, "panel pack: bias length");
+        // checked here, once, so that `run` (every layer of every batch) need not
+        assert!(
+            kernel.is_available(),
+            "panel pack: {kernel} not on this CPU"
+        );
         let mr = 2 * kernel.lanes();
         let np = out_dim.div_ceil(mr);
         let mut panels = vec![0.0; np * in_dim * mr];
@@ -88,8 +94,7 @@ impl PanelLinear {
     /// contiguous values) into `y` (each `out_dim` contiguous values).
     ///
     /// # Panics
-    /// If `x` or `y` is not `n` whole inputs or outputs, or if the layer was packed for a
-    /// kernel this CPU does not run.
+    /// If `x` or `y` is not `n` whole inputs or outputs.
     pub fn run(&self, x: &[f32], y: &mut [f32], n: usize, epi: Epilogue) {
         assert!(
             x.len() == n * self.in_dim && y.len() == n * self.out_dim,
@@ -99,13 +104,9 @@ impl PanelLinear {
             x.len(),
             y.len()
         );
-        assert!(
-            self.kernel.is_available(),
-            "panel: {} not on this CPU",
-            self.kernel
-        );
         match self.kernel {
-            // SAFETY: the CPU runs the kernel and the sizes match (both asserted above).
+            // SAFETY: the CPU runs the kernel (checked once, in `pack`); the sizes match
+            // (asserted above).
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx512 => unsafe { crate::simd::avx512::panel(self, x, y, n, epi) },
             // SAFETY: as above.
