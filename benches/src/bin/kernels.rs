@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use serde_json::json;
 use srpo_compute::Kernel;
 use srpo_compute::gemm::{self, Operand};
 use srpo_compute::peak::fma_gflops;
@@ -40,6 +41,10 @@ struct Cli {
     /// What to measure (the shares need `peak`).
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Section::Peak, Section::Gemm, Section::Steps])]
     sections: Vec<Section>,
+    /// One JSON object per figure on stdout instead of the text report (what
+    /// `scripts/torch-side-by-side.sh` reads).
+    #[arg(long)]
+    json: bool,
 }
 
 /// A part of the report.
@@ -84,8 +89,13 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let best = Kernel::best();
     let mut peak = Vec::new();
+    let heading = |text: &str| {
+        if !cli.json {
+            println!("{text}");
+        }
+    };
     if cli.sections.contains(&Section::Peak) {
-        println!("# FMA peak (register-only loop), GFLOP/s");
+        heading("# FMA peak (register-only loop), GFLOP/s");
     }
     for &t in cli
         .threads
@@ -97,7 +107,12 @@ fn main() -> Result<()> {
             let g = (0..5)
                 .map(|_| fma_gflops(k, t, 50_000_000))
                 .fold(0.0, f64::max);
-            println!("{:10} threads={t}  {g:7.1}", k.name());
+            if cli.json {
+                let row = json!({"section": "peak", "kernel": k.name(), "threads": t, "gflops": g});
+                println!("{row}");
+            } else {
+                println!("{:10} threads={t}  {g:7.1}", k.name());
+            }
             if k == best {
                 peak.push((t, g));
             }
@@ -106,7 +121,9 @@ fn main() -> Result<()> {
     let peak_at = |t: usize| peak.iter().find(|p| p.0 == t).map_or(f64::NAN, |p| p.1);
 
     if cli.sections.contains(&Section::Gemm) {
-        println!("\n# training GEMM ({best}), GFLOP/s and share of the peak at that thread count");
+        heading(&format!(
+            "\n# training GEMM ({best}), GFLOP/s and share of the peak at that thread count"
+        ));
     }
     for &t in cli
         .threads
@@ -145,10 +162,16 @@ fn main() -> Result<()> {
                 let mut c = vec![0.0f32; m * n];
                 let s = pool.install(|| time(cli.reps, || gemm::gemm(1.0, a, bo, 0.0, &mut c, m)));
                 let g = 2.0 * (m * k * n) as f64 / s / 1e9;
-                println!(
-                    "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5}  {g:7.1} GFLOP/s  {:5.1} %",
-                    100.0 * g / peak_at(t)
-                );
+                let share = 100.0 * g / peak_at(t);
+                if cli.json {
+                    let row = json!({"section": "gemm", "threads": t, "batch": b, "shape": name,
+                        "m": m, "k": k, "n": n, "gflops": g, "peak_percent": share});
+                    println!("{row}");
+                } else {
+                    println!(
+                        "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5}  {g:7.1} GFLOP/s  {share:5.1} %"
+                    );
+                }
             }
         }
     }
@@ -156,7 +179,7 @@ fn main() -> Result<()> {
         return Ok(());
     }
 
-    println!("\n# training steps: steps/s, GEMM GFLOP/s over the whole step, share of the peak");
+    heading("\n# training steps: steps/s, GEMM GFLOP/s over the whole step, share of the peak");
     let (s, a) = DIMS;
     for &t in &cli.threads {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -176,11 +199,18 @@ fn main() -> Result<()> {
                     let secs = time(reps, &mut *f);
                     let macs = (gemm::macs_done() - macs0) as f64 / (reps + 1) as f64;
                     let g = 2.0 * macs / secs / 1e9;
-                    println!(
-                        "threads={t} batch={b:5} {stage:9} {:8.2} steps/s  {g:7.1} GFLOP/s  {:5.1} %",
-                        1.0 / secs,
-                        100.0 * g / peak_at(t)
-                    );
+                    let share = 100.0 * g / peak_at(t);
+                    if cli.json {
+                        let row = json!({"section": "steps", "threads": t, "batch": b,
+                            "stage": stage, "steps_per_s": 1.0 / secs, "gflops": g,
+                            "peak_percent": share});
+                        println!("{row}");
+                    } else {
+                        println!(
+                            "threads={t} batch={b:5} {stage:9} {:8.2} steps/s  {g:7.1} GFLOP/s  {share:5.1} %",
+                            1.0 / secs
+                        );
+                    }
                 };
                 let mut stage = BehaviorStage::new(BehaviorSpec::default(), s, a, 3e-4, &mut rng);
                 report("behaviour", &mut || {
