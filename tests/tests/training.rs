@@ -94,6 +94,9 @@ fn bandit_policies_land_on_the_best_mode_inside_the_data() {
             reward >= 0.9,
             "{name}: action {point:?} is nearest a mode paying {reward}"
         );
+        if bandit == Bandit::EightGaussians {
+            baselines_from_the_same_stages(name, &dir, point);
+        }
         if bandit == Bandit::Rings {
             let r = point[0].hypot(point[1]);
             assert!(
@@ -117,6 +120,61 @@ fn bandit_policies_land_on_the_best_mode_inside_the_data() {
             assert!(dir.join("train").join(f).exists(), "{name}: train/{f}");
         }
     }
+}
+
+/// BC and AWR trained into the SRPO run's directory reuse its behaviour model and critic, say
+/// what they are in their files, and fall where their losses put them on 8gaussians: BC on the
+/// data's mean (the centre, between all eight modes), AWR pulled from it toward the best mode,
+/// SRPO (`srpo`, the action already checked) on the best mode itself.
+fn baselines_from_the_same_stages(name: &str, dir: &Path, srpo: [f32; 2]) {
+    let best = Bandit::EightGaussians.best_mode();
+    let dist = |a: [f32; 2]| (a[0] - best[0]).hypot(a[1] - best[1]);
+    let mut points = BTreeMap::new();
+    for objective in ["bc", "awr"] {
+        let report = train(
+            &[
+                "--bandit",
+                name,
+                "--preset",
+                "tiny",
+                "--bandit-samples",
+                "20000",
+                "--objective",
+                objective,
+            ],
+            dir,
+        );
+        let sources: Vec<&str> = report["stages"]
+            .as_array()
+            .expect("stages")
+            .iter()
+            .map(|s| s["source"].as_str().unwrap_or_default())
+            .collect();
+        assert!(
+            sources[0].starts_with("reused") && sources[1].starts_with("reused"),
+            "{objective}: {sources:?}"
+        );
+        assert_eq!(sources[2], "trained");
+        let model = ModelFile::read(last_version(&report)).expect("model reads");
+        assert_eq!(model.info.extra["srpo.objective"], objective);
+        let prov = model.info.provenance.clone().unwrap_or_default();
+        assert!(prov.contains(&format!("objective {objective}")), "{prov}");
+        assert!(!model.info.extra.contains_key("srpo.beta"), "β is SRPO's");
+        let a = action(&model, &[0.0]);
+        points.insert(objective, [a[0], a[1]]);
+    }
+    let (bc, awr) = (points["bc"], points["awr"]);
+    assert!(
+        bc[0].hypot(bc[1]) < 0.5,
+        "BC {bc:?} is not at the data's mean"
+    );
+    assert!(
+        dist(awr) < dist(bc) - 0.3 && dist(srpo) < dist(awr),
+        "distances to the best mode: SRPO {srpo:?} {}, AWR {awr:?} {}, BC {bc:?} {}",
+        dist(srpo),
+        dist(awr),
+        dist(bc)
+    );
 }
 
 /// A medium-quality Pendulum dataset generated in Rust (half noisy expert, half random).

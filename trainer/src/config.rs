@@ -4,7 +4,8 @@
 use srpo_model_format::{BehaviorSpec, CriticSpec};
 
 use crate::data::RewardScale;
-use crate::stages::policy::{Twin, Weighting};
+use crate::stages::baselines::AwrConfig;
+use crate::stages::policy::{Objective, PolicyLoss, SrpoConfig, Twin, Weighting};
 
 /// Steps and batch size of one stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -170,6 +171,10 @@ pub struct TrainConfig {
     pub preset: PresetValues,
     /// Seed of every random draw.
     pub seed: u64,
+    /// What the policy stage minimises.
+    pub objective: Objective,
+    /// AWR's weighting (used when the objective is AWR).
+    pub awr: AwrConfig,
     /// β.
     pub beta: f32,
     /// ω(t).
@@ -196,6 +201,8 @@ impl TrainConfig {
             task: task.to_string(),
             preset: preset.values(),
             seed,
+            objective: Objective::Srpo,
+            awr: AwrConfig::upstream(maze),
             beta: beta_for_task(task).unwrap_or(DEFAULT_BETA),
             weighting: Weighting::Vds,
             twin: Twin::Mean,
@@ -204,6 +211,36 @@ impl TrainConfig {
             expectile: if maze { 0.9 } else { 0.7 },
             reward_scale: RewardScale::for_task(task),
             policy_layers: if maze { 4 } else { 2 },
+        }
+    }
+
+    /// The policy stage's loss under this configuration.
+    pub fn policy_loss(&self) -> PolicyLoss {
+        match self.objective {
+            Objective::Srpo => PolicyLoss::Srpo(SrpoConfig {
+                beta: self.beta,
+                weighting: self.weighting,
+                twin: self.twin,
+                baseline: self.baseline,
+                rms_normalize: self.rms_normalize,
+            }),
+            Objective::Bc => PolicyLoss::Bc,
+            Objective::Awr => PolicyLoss::Awr(self.awr),
+        }
+    }
+
+    /// The objective and the settings it depends on, for the model files' provenance.
+    pub fn describe_objective(&self) -> String {
+        match self.objective {
+            Objective::Srpo => format!(
+                "objective srpo; beta {}; weighting {:?}; twin {:?}; baseline {}",
+                self.beta, self.weighting, self.twin, self.baseline
+            ),
+            Objective::Bc => "objective bc".into(),
+            Objective::Awr => format!(
+                "objective awr; temperature {}; max weight {}",
+                self.awr.temperature, self.awr.max_weight
+            ),
         }
     }
 }

@@ -23,7 +23,7 @@ use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Dataset, RewardScale};
 use srpo_train::envs::pendulum;
 use srpo_train::run::{RunOptions, StageSel, train};
-use srpo_train::stages::policy::{Twin, Weighting};
+use srpo_train::stages::policy::{Objective, Twin, Weighting};
 
 /// Datasets generated in Rust.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -41,7 +41,8 @@ enum Builtin {
 /// no ε baseline, target twin-Q mean; τ 0.7, or 0.9 and RMS-normalised ∇Q and 4 policy layers
 /// when the task name contains "maze"; β from upstream's per-task table). Presets only change
 /// step counts, batch sizes and (tiny) network widths; every flag below that changes the
-/// algorithm says so.
+/// algorithm says so. --objective bc|awr trains a baseline policy in place of SRPO's (same
+/// data, critic, network and schedule), for tables that show what SRPO adds.
 ///
 /// Output in --out DIR: model-vNNNNNNNN.safetensors (policy + behaviour model + critic), a new
 /// version every --save-every policy steps and at the end, numbered above every version already
@@ -86,6 +87,17 @@ struct Cli {
     /// the dataset's file stem.
     #[arg(long)]
     task: Option<String>,
+    /// What the policy stage minimises: srpo (the method), or a baseline trained on the same
+    /// data from the same critic with the same network, optimiser and schedule: bc (‖π(s) − a‖²
+    /// to the data's actions) or awr (IQL's advantage-weighted regression, as upstream trains it
+    /// beside its critic: weights min(exp(T·(Q̄ − V)), 100)). Recorded in every model file
+    /// (srpo.objective); a finished behaviour model and critic in --out are reused, so a
+    /// baseline after an SRPO run trains only its policy.
+    #[arg(long, value_enum, default_value_t = Objective::Srpo)]
+    objective: Objective,
+    /// AWR's temperature T (default 3, 10 for AntMaze, as upstream).
+    #[arg(long)]
+    awr_temperature: Option<f32>,
     /// Temperature β (changes the algorithm's default, which is upstream's per-task table,
     /// 0.05 for tasks not in it, 0.2 for --bandit).
     #[arg(long)]
@@ -237,6 +249,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         cfg.beta = b;
     }
+    cfg.objective = cli.objective;
+    if let Some(t) = cli.awr_temperature {
+        if !(t.is_finite() && t >= 0.0) {
+            bail!("--awr-temperature must be a finite number ≥ 0, got {t}");
+        }
+        cfg.awr.temperature = t;
+    }
     cfg.weighting = cli.weighting;
     cfg.twin = cli.twin;
     cfg.baseline = cli.baseline;
@@ -282,7 +301,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         data.multiply_rewards(f);
     }
     eprintln!(
-        "srpo-train: {} — {} transitions, obs {} act {}, reward scale {:?} (×{:.4}), action scale {}; β {}, τ {}, preset {:?}",
+        "srpo-train: {} — {} transitions, obs {} act {}, reward scale {:?} (×{:.4}), action scale {}; {}, τ {}, preset {:?}",
         data.name,
         data.len(),
         data.obs_dim,
@@ -290,7 +309,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         cfg.reward_scale,
         data.reward_factor,
         data.action_scale,
-        cfg.beta,
+        cfg.describe_objective(),
         cfg.expectile,
         cli.preset
     );
@@ -304,7 +323,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             data.reward_factor
         );
     }
-    if cli.beta.is_none() && beta_for_task(&task).is_none() {
+    if cfg.objective == Objective::Srpo && cli.beta.is_none() && beta_for_task(&task).is_none() {
         eprintln!(
             "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
             cfg.beta

@@ -26,7 +26,7 @@ use crate::report::StageLog;
 use crate::stages::Batch;
 use crate::stages::behavior::BehaviorStage;
 use crate::stages::critic::{CriticStage, IqlConfig};
-use crate::stages::policy::{PolicyStage, SrpoConfig};
+use crate::stages::policy::{Objective, PolicyStage};
 
 /// Which stages a run trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -198,16 +198,28 @@ fn stage_meta(
 fn stage_settings(stage: &str, cfg: &TrainConfig) -> Vec<(&'static str, String, &'static str)> {
     match stage {
         "critic" => vec![("srpo.expectile", cfg.expectile.to_string(), "--expectile")],
-        "policy" => vec![
-            ("srpo.beta", cfg.beta.to_string(), "--beta"),
-            (
-                "srpo.weighting",
-                format!("{:?}", cfg.weighting),
-                "--weighting",
-            ),
-            ("srpo.twin", format!("{:?}", cfg.twin), "--twin"),
-            ("srpo.baseline", cfg.baseline.to_string(), "--baseline"),
-        ],
+        "policy" => {
+            let mut v = vec![("srpo.objective", cfg.objective.name().into(), "--objective")];
+            match cfg.objective {
+                Objective::Srpo => v.extend([
+                    ("srpo.beta", cfg.beta.to_string(), "--beta"),
+                    (
+                        "srpo.weighting",
+                        format!("{:?}", cfg.weighting),
+                        "--weighting",
+                    ),
+                    ("srpo.twin", format!("{:?}", cfg.twin), "--twin"),
+                    ("srpo.baseline", cfg.baseline.to_string(), "--baseline"),
+                ]),
+                Objective::Bc => {}
+                Objective::Awr => v.push((
+                    "srpo.awr_temperature",
+                    cfg.awr.temperature.to_string(),
+                    "--awr-temperature",
+                )),
+            }
+            v
+        }
         _ => Vec::new(),
     }
 }
@@ -644,27 +656,24 @@ impl VersionWriter<'_> {
             .to_policy_weights()
             .map_err(|e| TrainError::Write(e.to_string()))?;
         let provenance = format!(
-            "{}; task {}; seed {}; beta {}; weighting {:?}; twin {:?}; baseline {}; {}; policy {}/{}x{}",
+            "{}; task {}; seed {}; {}; {}; policy {}/{}x{}",
             tool(),
             cfg.task,
             cfg.seed,
-            cfg.beta,
-            cfg.weighting,
-            cfg.twin,
-            cfg.baseline,
+            cfg.describe_objective(),
             self.upstream,
             step,
             p.policy.steps,
             p.policy.batch
         );
-        let info = ModelInfo {
+        let mut info = ModelInfo {
             model_version: version,
             created_at: Some(rfc3339_utc(std::time::SystemTime::now())),
             dataset: Some(self.data.name.clone()),
             provenance: Some(provenance),
             extra: BTreeMap::from([
                 (ACTION_SCALE_KEY.into(), self.data.action_scale.to_string()),
-                ("srpo.beta".into(), cfg.beta.to_string()),
+                ("srpo.objective".into(), cfg.objective.name().into()),
                 ("srpo.policy_step".into(), step.to_string()),
                 // the critic inside is in these units (β and Q values are relative to it)
                 (
@@ -675,6 +684,9 @@ impl VersionWriter<'_> {
                 ("srpo.task".into(), cfg.task.clone()),
             ]),
         };
+        if cfg.objective == Objective::Srpo {
+            info.extra.insert("srpo.beta".into(), cfg.beta.to_string());
+        }
         let mut model = ModelFile::new(info, weights);
         model.behavior = Some(self.behavior.clone());
         model.critic = Some(self.critic.clone());
@@ -700,11 +712,15 @@ struct PolicyRunner<'a> {
 
 impl Runner for PolicyRunner<'_> {
     fn step(&mut self, k: u64) -> Result<(Vec<f32>, f32), TrainError> {
-        let states = Batch::gather_states(self.stream.data, self.stream.next_batch());
+        let batch = Batch::gather(self.stream.data, self.stream.next_batch());
         let lr = self.st.schedule.at(self.st.opt.step);
-        let out = self
-            .st
-            .step(&states, self.behavior, self.critic, &mut self.stream.rng);
+        let out = self.st.step(
+            &batch.s,
+            &batch.a,
+            self.behavior,
+            self.critic,
+            &mut self.stream.rng,
+        );
         if (k + 1).is_multiple_of(self.save_every) && k + 1 < self.total {
             self.writer.write(&self.st.policy, k + 1)?;
         }
@@ -734,13 +750,7 @@ fn policy_stage(
         .remove_stale_temporaries(std::time::Duration::from_secs(60))?;
     let (s, a) = (data.obs_dim, data.act_dim);
     let plan = cfg.preset.policy;
-    let srpo = SrpoConfig {
-        beta: cfg.beta,
-        weighting: cfg.weighting,
-        twin: cfg.twin,
-        baseline: cfg.baseline,
-        rms_normalize: cfg.rms_normalize,
-    };
+    let loss = cfg.policy_loss();
     let schedule = Cosine {
         lr: 3e-4,
         lr_min: 0.0,
@@ -748,7 +758,7 @@ fn policy_stage(
     };
     let hidden = vec![cfg.preset.policy_hidden; cfg.policy_layers];
     let mut rng = stage_rng(cfg.seed, 3);
-    let mut st = PolicyStage::new(s, &hidden, a, schedule, srpo, &mut rng);
+    let mut st = PolicyStage::new(s, &hidden, a, schedule, loss, &mut rng);
     let (stream, start, snap) = open_stream(NAME, data, cfg, &plan, opts, fp, rng)?;
     if let Some((file, path)) = snap {
         let mut dims = vec![s];

@@ -8,13 +8,12 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group};
 use srpo_model_format::{BehaviorSpec, CriticSpec};
 use srpo_nn::nets::{IqlCritic, ScoreNet};
-use srpo_nn::optim::Cosine;
 use srpo_nn::rng::Rng;
 use srpo_nn::tensor::Mat;
 use srpo_train::stages::Batch;
 use srpo_train::stages::behavior::BehaviorStage;
 use srpo_train::stages::critic::{CriticStage, IqlConfig};
-use srpo_train::stages::policy::{PolicyStage, SrpoConfig, Twin, Weighting};
+use srpo_train::stages::policy::PolicyStage;
 
 const DIMS: (usize, usize) = (17, 6);
 const BATCH: usize = 256;
@@ -43,21 +42,17 @@ fn steps(c: &mut Criterion) {
     let mut stage = CriticStage::resume(critic.clone(), IqlConfig::default());
     g.bench_function("critic", |b| b.iter(|| stage.step(black_box(&data))));
 
-    let schedule = Cosine {
-        lr: 3e-4,
-        lr_min: 0.0,
-        t_max: 1_000_000,
-    };
-    let config = SrpoConfig {
-        beta: 0.05,
-        weighting: Weighting::Vds,
-        baseline: false,
-        rms_normalize: false,
-        twin: Twin::Mean,
-    };
-    let mut stage = PolicyStage::new(s, &[256, 256], a, schedule, config, &mut rng);
+    let mut stage = PolicyStage::upstream(s, a, 0.05, &mut rng);
     g.bench_function("policy", |b| {
-        b.iter(|| stage.step(black_box(&data.s), &behavior, &critic, &mut step_rng))
+        b.iter(|| {
+            stage.step(
+                black_box(&data.s),
+                &data.a,
+                &behavior,
+                &critic,
+                &mut step_rng,
+            )
+        })
     });
     g.finish();
 }

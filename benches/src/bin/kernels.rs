@@ -18,12 +18,11 @@ use srpo_compute::gemm::{self, Operand};
 use srpo_compute::peak::fma_gflops;
 use srpo_model_format::{BehaviorSpec, CriticSpec};
 use srpo_nn::nets::{IqlCritic, ScoreNet};
-use srpo_nn::optim::Cosine;
 use srpo_nn::rng::Rng;
 use srpo_train::stages::Batch;
 use srpo_train::stages::behavior::BehaviorStage;
 use srpo_train::stages::critic::{CriticStage, IqlConfig};
-use srpo_train::stages::policy::{PolicyStage, SrpoConfig, Twin, Weighting};
+use srpo_train::stages::policy::PolicyStage;
 
 /// FMA peak, training GEMMs and training steps, each as a share of the peak.
 #[derive(Debug, Parser)]
@@ -220,22 +219,10 @@ fn main() -> Result<()> {
                 report("critic", &mut || {
                     stage.step(&data);
                 });
-                let schedule = Cosine {
-                    lr: 3e-4,
-                    lr_min: 0.0,
-                    t_max: 1_000_000,
-                };
-                let config = SrpoConfig {
-                    beta: 0.05,
-                    weighting: Weighting::Vds,
-                    baseline: false,
-                    rms_normalize: false,
-                    twin: Twin::Mean,
-                };
-                let mut stage = PolicyStage::new(s, &[256, 256], a, schedule, config, &mut rng);
+                let mut stage = PolicyStage::upstream(s, a, 0.05, &mut rng);
                 let mut policy_rng = rng.fork();
                 report("policy", &mut || {
-                    stage.step(&data.s, &behavior, &critic, &mut policy_rng);
+                    stage.step(&data.s, &data.a, &behavior, &critic, &mut policy_rng);
                 });
             });
         }

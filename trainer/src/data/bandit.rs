@@ -79,6 +79,17 @@ impl Bandit {
         }
     }
 
+    /// The centre of the best-paying mode of 8gaussians (a point on the best ring for rings).
+    pub fn best_mode(self) -> [f32; 2] {
+        match self {
+            Bandit::EightGaussians => {
+                let c = eight_centre(7);
+                [c[0] * 4.0 / 1.414, c[1] * 4.0 / 1.414]
+            }
+            Bandit::Rings => [1.5, 0.0],
+        }
+    }
+
     /// Distance from `a` to the nearest mode's centre (Gaussian) or ring: "inside the support"
     /// means within a few noise standard deviations.
     pub fn distance_to_support(self, a: [f32; 2]) -> f32 {

@@ -2,6 +2,7 @@
 //! optimisers with a `step` that draws its own batch, and the pure loss/gradient functions the
 //! parity tests call with fixed inputs.
 
+pub mod baselines;
 pub mod behavior;
 pub mod critic;
 pub mod policy;
@@ -58,15 +59,5 @@ impl Batch {
             s_next,
             d: Mat::zeros(1, n),
         }
-    }
-
-    /// Only the states (the policy stage needs nothing else).
-    pub fn gather_states(data: &Dataset, idx: &[u32]) -> Mat {
-        let mut out = Vec::with_capacity(idx.len() * data.obs_dim);
-        for &i in idx {
-            let i = i as usize;
-            out.extend_from_slice(&data.obs[i * data.obs_dim..(i + 1) * data.obs_dim]);
-        }
-        from_samples(data.obs_dim, &out)
     }
 }

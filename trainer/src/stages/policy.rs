@@ -5,6 +5,8 @@
 //! the SDS baseline); g = ∇ₐ ½(Q̄1 + Q̄2)(a, s) (or ∇ₐ min, `--twin min`) from the frozen *target* twin Q (optionally
 //! RMS-normalised per sample, forced on for AntMaze upstream); the gradient reaching the
 //! policy's output is (w_t ε̂ − β g)/B, back-propagated through tanh and the MLP.
+//!
+//! The same stage trains the baselines of [`super::baselines`] instead (`--objective`).
 
 use srpo_nn::nets::{IqlCritic, Mlp, NoisePredictor, ScoreNet};
 use srpo_nn::optim::{Adam, Cosine};
@@ -12,6 +14,7 @@ use srpo_nn::rng::Rng;
 use srpo_nn::tensor::{Mat, vstack};
 use srpo_nn::vp::VpSchedule;
 
+use super::baselines::{AwrConfig, advantages, regression_grad};
 use super::behavior::diffuse;
 
 /// The weight ω(t) of the score term (upstream `--WT`).
@@ -198,6 +201,59 @@ pub fn srpo_grad(
     out
 }
 
+/// What the policy stage minimises (`srpo-train --objective`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Objective {
+    /// SRPO's score-regularised gradient ω(t)·ε̂ − β·∇ₐQ (the method).
+    Srpo,
+    /// Behaviour cloning: ‖π(s) − a‖² to the data's actions (a baseline).
+    Bc,
+    /// IQL's advantage-weighted regression from the same critic (a baseline).
+    Awr,
+}
+
+impl Objective {
+    /// The name the CLI and the model files' metadata use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Srpo => "srpo",
+            Objective::Bc => "bc",
+            Objective::Awr => "awr",
+        }
+    }
+}
+
+/// A policy step's loss with what it depends on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PolicyLoss {
+    /// SRPO.
+    Srpo(SrpoConfig),
+    /// Behaviour cloning.
+    Bc,
+    /// Advantage-weighted regression.
+    Awr(AwrConfig),
+}
+
+impl PolicyLoss {
+    /// Which objective this is.
+    pub fn objective(&self) -> Objective {
+        match self {
+            PolicyLoss::Srpo(_) => Objective::Srpo,
+            PolicyLoss::Bc => Objective::Bc,
+            PolicyLoss::Awr(_) => Objective::Awr,
+        }
+    }
+}
+
+/// What one policy step reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyStep {
+    /// The objective's loss.
+    pub loss: f32,
+    /// Mean over the batch of the target heads' mean Q at the policy's actions.
+    pub q_mean: f32,
+}
+
 /// The policy being extracted, its optimiser and schedule.
 #[derive(Debug, Clone)]
 pub struct PolicyStage {
@@ -207,8 +263,8 @@ pub struct PolicyStage {
     pub opt: Adam,
     /// Cosine learning rate over the stage's steps.
     pub schedule: Cosine,
-    /// β and the rest.
-    pub config: SrpoConfig,
+    /// What it minimises.
+    pub loss: PolicyLoss,
 }
 
 impl PolicyStage {
@@ -218,7 +274,7 @@ impl PolicyStage {
         hidden: &[usize],
         act_dim: usize,
         schedule: Cosine,
-        config: SrpoConfig,
+        loss: PolicyLoss,
         rng: &mut Rng,
     ) -> Self {
         let mut dims = vec![obs_dim];
@@ -234,26 +290,87 @@ impl PolicyStage {
             opt: Adam::new(&policy.params(), 0.0),
             policy,
             schedule,
-            config,
+            loss,
         }
     }
 
-    /// One Adam step on the states `s`; returns the gradient summary.
+    /// Upstream's locomotion stage with its defaults (two hidden layers of 256, cosine over 1M
+    /// steps, ω = σ², the heads' mean, no baseline) and β `beta`: what the step benchmarks time.
+    pub fn upstream(obs_dim: usize, act_dim: usize, beta: f32, rng: &mut Rng) -> Self {
+        let schedule = Cosine {
+            lr: 3e-4,
+            lr_min: 0.0,
+            t_max: 1_000_000,
+        };
+        let config = SrpoConfig {
+            beta,
+            weighting: Weighting::Vds,
+            baseline: false,
+            rms_normalize: false,
+            twin: Twin::Mean,
+        };
+        Self::new(
+            obs_dim,
+            &[256, 256],
+            act_dim,
+            schedule,
+            PolicyLoss::Srpo(config),
+            rng,
+        )
+    }
+
+    /// One Adam step on the states `s` and the data's actions `a` for them (the baselines
+    /// regress on `a`; SRPO does not read it).
     pub fn step(
         &mut self,
         s: &Mat,
+        a: &Mat,
         behavior: &ScoreNet,
         critic: &IqlCritic,
         rng: &mut Rng,
-    ) -> SrpoGrad {
+    ) -> PolicyStep {
         let b = s.ncols();
-        let t: Vec<f32> = (0..b).map(|_| rng.uniform() * 0.96 + 0.02).collect();
-        let mut z = Mat::zeros(self.policy.layers.last().map_or(0, |l| l.out_dim()), b);
-        rng.fill_normal(z.as_mut_slice());
-        let out = srpo_grad(&mut self.policy, behavior, critic, s, &t, &z, &self.config);
+        let out = match &self.loss {
+            PolicyLoss::Srpo(cfg) => {
+                let t: Vec<f32> = (0..b).map(|_| rng.uniform() * 0.96 + 0.02).collect();
+                let mut z = Mat::zeros(self.policy.layers.last().map_or(0, |l| l.out_dim()), b);
+                rng.fill_normal(z.as_mut_slice());
+                let g = srpo_grad(&mut self.policy, behavior, critic, s, &t, &z, cfg);
+                PolicyStep {
+                    loss: g.loss,
+                    q_mean: g.q_mean,
+                }
+            }
+            PolicyLoss::Bc => regression_step(&mut self.policy, critic, s, a, None),
+            PolicyLoss::Awr(cfg) => {
+                let w = cfg.weights(&advantages(critic, s, a));
+                regression_step(&mut self.policy, critic, s, a, Some(&w))
+            }
+        };
         let lr = self.schedule.at(self.opt.step);
         self.opt.step(self.policy.params_mut(), lr);
         out
+    }
+}
+
+/// A BC or AWR gradient, with the target heads' mean Q at the policy's actions for the log.
+fn regression_step(
+    policy: &mut Mlp,
+    critic: &IqlCritic,
+    s: &Mat,
+    a: &Mat,
+    w: Option<&[f32]>,
+) -> PolicyStep {
+    let (loss, pi) = regression_grad(policy, s, a, w);
+    let (q1, q2) = critic.q_target.both(&vstack(&[&pi, s]));
+    let q_sum: f64 = q1
+        .iter()
+        .zip(q2.iter())
+        .map(|(x, y)| 0.5 * f64::from(x + y))
+        .sum();
+    PolicyStep {
+        loss,
+        q_mean: (q_sum / s.ncols() as f64) as f32,
     }
 }
 
