@@ -162,6 +162,17 @@ pub fn line_chart(
     Ok(())
 }
 
+/// One bar of a bar chart.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bar {
+    /// Label under the bar.
+    pub label: String,
+    /// Height.
+    pub value: f64,
+    /// Half-length of an error bar drawn through the top (e.g. a standard deviation); 0: none.
+    pub error: f64,
+}
+
 /// Draws one bar per `(label, value)` on a logarithmic value axis (values spanning decades,
 /// e.g. latencies from µs to ms), each bar labelled with its value, in a 960×540 PNG.
 pub fn bar_chart_log(
@@ -170,65 +181,150 @@ pub fn bar_chart_log(
     y_label: &str,
     bars: &[(String, f64)],
 ) -> Result<(), PlotError> {
+    let bars: Vec<Bar> = bars
+        .iter()
+        .map(|(label, value)| Bar {
+            label: label.clone(),
+            value: *value,
+            error: 0.0,
+        })
+        .collect();
+    bar_chart(path, title, y_label, &bars, Scale::Log)
+}
+
+/// Draws `bars` from the axis (the bottom of a log axis, 0 on a linear one, so negative
+/// values hang below it), each labelled with its value and with its error bar, in a 960×540
+/// PNG. Bars a log axis cannot show (non-positive) and non-finite ones are left out.
+pub fn bar_chart(
+    path: &Path,
+    title: &str,
+    y_label: &str,
+    bars: &[Bar],
+    scale: Scale,
+) -> Result<(), PlotError> {
     register_font();
     let err = |reason: String| PlotError {
         path: path.to_path_buf(),
         reason,
     };
-    let bars: Vec<&(String, f64)> = bars
+    let bars: Vec<&Bar> = bars
         .iter()
-        .filter(|(_, v)| v.is_finite() && *v > 0.0)
+        .filter(|b| b.value.is_finite() && (scale == Scale::Linear || b.value > 0.0))
         .collect();
     if bars.is_empty() {
-        return Err(err("no positive values to draw".into()));
+        return Err(err(match scale {
+            Scale::Log => "no positive values to draw".into(),
+            Scale::Linear => "no finite values to draw".into(),
+        }));
     }
-    let lo = bars.iter().map(|b| b.1).fold(f64::INFINITY, f64::min);
-    let hi = bars.iter().map(|b| b.1).fold(f64::NEG_INFINITY, f64::max);
-    let (y0, y1) = (lo / 3.0, hi * 3.0);
+    let error = |b: &Bar| {
+        if b.error.is_finite() {
+            b.error.abs()
+        } else {
+            0.0
+        }
+    };
+    let lo = bars
+        .iter()
+        .map(|b| b.value - error(b))
+        .fold(f64::INFINITY, f64::min);
+    let hi = bars
+        .iter()
+        .map(|b| b.value + error(b))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (y0, y1) = match scale {
+        Scale::Log => (
+            bars.iter().map(|b| b.value).fold(f64::INFINITY, f64::min) / 3.0,
+            hi * 3.0,
+        ),
+        Scale::Linear => {
+            let (lo, hi) = padded(lo.min(0.0), hi.max(0.0), scale);
+            (lo, hi + (hi - lo) * 0.05)
+        }
+    };
+    let base = match scale {
+        Scale::Log => y0,
+        Scale::Linear => 0.0,
+    };
     let root = BitMapBackend::new(path, (960, 540)).into_drawing_area();
     let draw = |e: &dyn std::fmt::Display| err(e.to_string());
     root.fill(&WHITE).map_err(|e| draw(&e))?;
     let n = bars.len();
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 24))
-        .margin(12)
-        .x_label_area_size(60)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0.0..n as f64, (y0..y1).log_scale())
-        .map_err(|e| draw(&e))?;
-    let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(n * 2 + 1)
-        .x_label_formatter(&|x| {
-            let i = (x - 0.5).round();
-            if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() {
-                labels[i as usize].clone()
-            } else {
-                String::new()
+    let builder = |root| {
+        let mut b = ChartBuilder::on(root);
+        b.caption(title, ("sans-serif", 24))
+            .margin(12)
+            .x_label_area_size(60)
+            .y_label_area_size(70);
+        b
+    };
+    let labels: Vec<String> = bars.iter().map(|b| b.label.clone()).collect();
+    let label_at = |x: &f64| {
+        let i = (x - 0.5).round();
+        if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() {
+            labels[i as usize].clone()
+        } else {
+            String::new()
+        }
+    };
+    // one drawing routine for both coordinate systems (plotters types them apart)
+    macro_rules! draw_bars {
+        ($chart:expr, $text_y:expr) => {{
+            let mut chart = $chart.map_err(|e| draw(&e))?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(n * 2 + 1)
+                .x_label_formatter(&label_at)
+                .y_desc(y_label)
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(|e| draw(&e))?;
+            for (i, b) in bars.iter().enumerate() {
+                let color = COLORS[i % COLORS.len()];
+                let x = i as f64;
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(x + 0.15, base), (x + 0.85, b.value)],
+                        color.filled(),
+                    )))
+                    .map_err(|e| draw(&e))?;
+                let e = error(b);
+                if e > 0.0 {
+                    let (top, bottom) = (b.value + e, b.value - e);
+                    let whisker = [
+                        vec![(x + 0.5, bottom), (x + 0.5, top)],
+                        vec![(x + 0.4, top), (x + 0.6, top)],
+                        vec![(x + 0.4, bottom), (x + 0.6, bottom)],
+                    ];
+                    chart
+                        .draw_series(
+                            whisker
+                                .into_iter()
+                                .map(|l| PathElement::new(l, BLACK.stroke_width(2))),
+                        )
+                        .map_err(|e| draw(&e))?;
+                }
+                let text_y: f64 = $text_y(b.value + e);
+                chart
+                    .draw_series(std::iter::once(Text::new(
+                        format_value(b.value),
+                        (x + 0.3, text_y),
+                        ("sans-serif", 14),
+                    )))
+                    .map_err(|e| draw(&e))?;
             }
-        })
-        .y_desc(y_label)
-        .label_style(("sans-serif", 14))
-        .draw()
-        .map_err(|e| draw(&e))?;
-    for (i, (_, v)) in bars.iter().enumerate() {
-        let color = COLORS[i % COLORS.len()];
-        let x = i as f64;
-        chart
-            .draw_series(std::iter::once(Rectangle::new(
-                [(x + 0.15, y0), (x + 0.85, *v)],
-                color.filled(),
-            )))
-            .map_err(|e| draw(&e))?;
-        chart
-            .draw_series(std::iter::once(Text::new(
-                format_value(*v),
-                (x + 0.3, *v * 1.15),
-                ("sans-serif", 14),
-            )))
-            .map_err(|e| draw(&e))?;
+        }};
+    }
+    match scale {
+        Scale::Log => draw_bars!(
+            builder(&root).build_cartesian_2d(0.0..n as f64, (y0..y1).log_scale()),
+            |top: f64| top * 1.15
+        ),
+        Scale::Linear => draw_bars!(
+            builder(&root).build_cartesian_2d(0.0..n as f64, y0..y1),
+            |top: f64| top + (y1 - y0) * 0.04
+        ),
     }
     root.present().map_err(|e| draw(&e))?;
     Ok(())
@@ -238,9 +334,9 @@ const COLORS: [RGBColor; 6] = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
 
 /// Three significant digits.
 fn format_value(v: f64) -> String {
-    if v >= 100.0 {
+    if v.abs() >= 100.0 {
         format!("{v:.0}")
-    } else if v >= 10.0 {
+    } else if v.abs() >= 10.0 {
         format!("{v:.1}")
     } else {
         format!("{v:.2}")
@@ -311,5 +407,30 @@ mod tests {
         );
         let e = bar_chart_log(&path, "p50", "µs", &[("x".into(), 0.0)]).unwrap_err();
         assert!(e.to_string().contains("no positive values"), "{e}");
+        // linear, negative values and error bars (Pendulum's returns)
+        let bars = [
+            ("srpo", -150.0, 12.0),
+            ("bc", -420.0, 80.0),
+            ("awr", 0.0, 0.0),
+        ]
+        .map(|(label, value, error)| Bar {
+            label: label.into(),
+            value,
+            error,
+        });
+        let path = dir.path().join("returns.png");
+        bar_chart(&path, "return", "return", &bars, Scale::Linear).expect("draws");
+        assert!(
+            std::fs::read(&path)
+                .expect("written")
+                .starts_with(b"\x89PNG")
+        );
+        let nan = Bar {
+            label: "x".into(),
+            value: f64::NAN,
+            error: 0.0,
+        };
+        let e = bar_chart(&path, "r", "r", &[nan], Scale::Linear).unwrap_err();
+        assert!(e.to_string().contains("no finite values"), "{e}");
     }
 }

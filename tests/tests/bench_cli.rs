@@ -100,3 +100,102 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }
 }
+
+/// srpo-quality on the built-in Pendulum data at a test's size: the shared stages trained once
+/// and loaded by every policy run, every objective and seed evaluated through a real server
+/// next to a sampler, the report in three forms; a second invocation redoes nothing.
+#[test]
+fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redoing_work() {
+    let out = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let quality = || {
+        Command::new(cargo_bin("srpo-benches", "srpo-quality"))
+            .args(["--builtin", "pendulum-medium", "--preset", "tiny"])
+            .args(["--seeds", "2", "--samplers", "idql", "--episodes", "2"])
+            .arg("--train-bin")
+            .arg(cargo_bin("srpo-train", "srpo-train"))
+            .arg("--server-bin")
+            .arg(cargo_bin("srpo-server", "srpo-server"))
+            .args(["--no-progress", "--sampler-threads", "1", "--out"])
+            .arg(out.path())
+            .args(["--", "--behavior-steps", "60", "--critic-steps", "60"])
+            .args(["--policy-steps", "60"])
+            .output()
+            .unwrap_or_else(|e| panic!("running srpo-quality: {e}"))
+    };
+    let first = quality();
+    let stderr = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "srpo-quality failed:\n{stderr}");
+    let stdout = String::from_utf8_lossy(&first.stdout);
+    assert!(stdout.contains("| policy | seeds | return |"), "{stdout}");
+    let text =
+        std::fs::read_to_string(out.path().join("report.json")).unwrap_or_else(|e| panic!("{e}"));
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
+    let mut seen: Vec<(String, u64)> = rows
+        .iter()
+        .map(|r| {
+            assert_eq!(r["dataset"], "pendulum-medium", "{r}");
+            // Pendulum returns lie in [−16.3, 0] per step over 200 steps
+            let ret = r["return_mean"].as_f64().unwrap_or(f64::NAN);
+            assert!((-3300.0..=0.0).contains(&ret), "{r}");
+            assert!(r["return_std"].as_f64().is_some_and(|s| s >= 0.0), "{r}");
+            assert!(r["normalized_score"].is_null(), "no D4RL reference: {r}");
+            assert!(r["train_s"].as_f64().is_some_and(|t| t > 0.0), "{r}");
+            assert!(r["latency_p50_us"].as_f64().is_some_and(|l| l > 0.0), "{r}");
+            let policy = r["policy"].as_str().unwrap_or_default().to_owned();
+            (policy, r["seed"].as_u64().unwrap_or(u64::MAX))
+        })
+        .collect();
+    seen.sort();
+    let want: Vec<(String, u64)> = [("awr", 0), ("awr", 1), ("bc", 0), ("bc", 1), ("idql", 0)]
+        .into_iter()
+        .chain([("srpo", 0), ("srpo", 1)])
+        .map(|(p, s)| (p.to_owned(), s))
+        .collect();
+    assert_eq!(seen, want, "{text}");
+    // every policy run loaded the shared stages instead of training its own
+    for run in ["srpo-seed0", "bc-seed1", "awr-seed0"] {
+        let record = out.path().join("runs").join(run).join("train.json");
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&record).unwrap_or_else(|e| panic!("{e}")),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let sources: Vec<&str> = report["stages"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|s| s["source"].as_str())
+            .collect();
+        assert!(
+            sources.len() == 3
+                && sources[0].starts_with("loaded")
+                && sources[0].contains("shared")
+                && sources[1].starts_with("loaded")
+                && sources[2] == "trained",
+            "{run}: {sources:?}"
+        );
+    }
+    let md = std::fs::read_to_string(out.path().join("report.md")).unwrap_or_default();
+    assert!(
+        md.contains("| idql | 1 |") && md.contains("(shared)"),
+        "{md}"
+    );
+    let png = std::fs::read(out.path().join("quality.png")).unwrap_or_else(|e| panic!("{e}"));
+    assert!(png.starts_with(b"\x89PNG"));
+
+    let second = quality();
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert!(second.status.success(), "the second run failed:\n{stderr}");
+    assert!(
+        !stderr.contains("srpo-train:"),
+        "it trained again:\n{stderr}"
+    );
+    assert_eq!(stderr.matches("done before").count(), 2 + 6, "{stderr}");
+    assert_eq!(
+        stderr.matches("evaluated before").count(),
+        6 + 1,
+        "{stderr}"
+    );
+    let again = std::fs::read_to_string(out.path().join("report.json")).unwrap_or_default();
+    assert_eq!(again, text, "the same figures");
+}

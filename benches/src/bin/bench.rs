@@ -16,7 +16,7 @@ use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -24,6 +24,7 @@ use clap::{Parser, Subcommand};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
+use srpo_benches::{new_hist, pendulum_episodes, sibling_bin, spawn, stop};
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
 use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
@@ -560,10 +561,6 @@ impl Ctx {
     }
 }
 
-fn new_hist() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("constant histogram bounds")
-}
-
 /// The built-in model: HalfCheetah dims, the paper's networks, random weights.
 fn builtin_model() -> Result<ModelFile> {
     let info = ModelInfo {
@@ -695,16 +692,12 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
 
 fn orchestrate(cli: &Cli) -> Result<()> {
     let me = std::env::current_exe()?;
-    let server_bin = match &cli.server_bin {
-        Some(p) => p.clone(),
-        None => me.with_file_name("srpo-server"),
-    };
-    if !server_bin.exists() {
-        bail!(
-            "{} not found; build it with `cargo build --release -p srpo-server` or pass --server-bin",
-            server_bin.display()
-        );
-    }
+    let server_bin = sibling_bin(
+        cli.server_bin.as_deref(),
+        "srpo-server",
+        "srpo-server",
+        "--server-bin",
+    )?;
     if cli.pin {
         pin_to(0);
     }
@@ -833,7 +826,6 @@ struct Quality {
 /// Runs `--episodes` episodes of `env` for every policy kind measured, each action from a
 /// freshly started server in block mode (samplers on --sampler-threads).
 fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Quality>> {
-    use srpo_train::envs::pendulum;
     let (s, a) = (ctx.model.policy.obs_dim(), ctx.model.policy.act_dim());
     if (s, a) != (3, 1) {
         bail!("--eval {env}: the model has obs {s} / act {a}; Pendulum-v1 has obs 3 / act 1");
@@ -863,28 +855,10 @@ fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Qua
         let child = spawn(ctx.server(&service, &root, "block", kind, cli.sampler_threads))?;
         let opts = ctx.client_options(&root, WaitMode::Block, ClientOptions::default().block_spin);
         let mut hist = new_hist();
-        let result = (|| -> Result<(f32, f32)> {
-            let mut c = PolicyClient::connect(&service, &opts)?;
-            let mut failure = None;
-            let (mean, std) = pendulum::evaluate(cli.episodes, 1001, |o| {
-                let mut act = [0f32; MAX_ACT];
-                let t = Instant::now();
-                match c.act_into(&o, &mut act) {
-                    Ok(_) => {
-                        hist.saturating_record(t.elapsed().as_nanos() as u64);
-                        act[0] * scale
-                    }
-                    Err(e) => {
-                        failure.get_or_insert(e);
-                        0.0
-                    }
-                }
-            });
-            match failure {
-                Some(e) => Err(anyhow!("{} on {env}: {e}", kind.name())),
-                None => Ok((mean, std)),
-            }
-        })();
+        let result = PolicyClient::connect(&service, &opts)
+            .map_err(anyhow::Error::from)
+            .and_then(|mut c| pendulum_episodes(&mut c, cli.episodes, scale, &mut hist))
+            .with_context(|| format!("{} on {env}", kind.name()));
         stop(child);
         let (mean, std) = result?;
         out.push(Quality {
@@ -897,29 +871,6 @@ fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Qua
         });
     }
     Ok(out)
-}
-
-fn spawn(mut cmd: Command) -> Result<Child> {
-    Ok(cmd
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()?)
-}
-
-fn stop(mut child: Child) {
-    let _ = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status();
-    let deadline = Instant::now() + Duration::from_secs(3);
-    while Instant::now() < deadline {
-        if let Ok(Some(_)) = child.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
 }
 
 fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histogram<u64>> {
