@@ -70,8 +70,10 @@ serve_and_ask() {
     local root=$1 as=() dir
     [ -n "$2" ] && as=(setpriv --reuid="$2" --regid="$2" --init-groups --)
     dir=$(mktemp -d -p "$work")
-    [ -n "$2" ] && chown "$2" "$dir"
-    "${as[@]}" "$root/usr/bin/srpo-model" import testdata/srpo-hopper/policy_hopper_seed0.pth --out "$dir/models" > /dev/null
+    # the fixture goes in with the user's files: the clone may sit where only we can read
+    cp testdata/srpo-hopper/policy_hopper_seed0.pth "$dir/"
+    [ -n "$2" ] && chown -R "$2" "$dir"
+    "${as[@]}" "$root/usr/bin/srpo-model" import "$dir/policy_hopper_seed0.pth" --out "$dir/models" > /dev/null
     sed -e "s#^models = .*#models = \"$dir/models\"#" -e "s#^service = .*#service = \"pkg/policy\"#" \
         -e "s#^metrics-addr = .*#metrics-addr = \"127.0.0.1:0\"#" "$root/etc/srpo-serve/example.toml" > "$dir/robot.toml"
     printf 'domain = "%s"\niox-root = "%s"\n' "$domain" "$dir/iox" >> "$dir/robot.toml"
