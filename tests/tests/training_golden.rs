@@ -184,7 +184,7 @@ fn srpo_step_matches_pytorch() {
         weighting: policy::Weighting::Vds,
         twin: policy::Twin::Mean,
         baseline: false,
-        rms_normalize: false,
+        guidance_norm: policy::GuidanceNorm::Off,
     };
     let out = policy::srpo_grad(&mut f.policy, &f.behavior, &f.critic, &s, &t, &z, &cfg);
     close(&out.action, &mat(&g, "policy_action"), "policy action");
@@ -220,7 +220,7 @@ fn srpo_step_matches_pytorch() {
     // the AntMaze variant normalises ∇ₐQ by its per-sample RMS
     let mut p2 = load();
     let rms = policy::SrpoConfig {
-        rms_normalize: true,
+        guidance_norm: policy::GuidanceNorm::Sample,
         ..cfg
     };
     let out = policy::srpo_grad(&mut p2.policy, &p2.behavior, &p2.critic, &s, &t, &z, &rms);

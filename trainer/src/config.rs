@@ -5,7 +5,7 @@ use srpo_model_format::{BehaviorSpec, CriticSpec};
 
 use crate::data::RewardScale;
 use crate::stages::baselines::AwrConfig;
-use crate::stages::policy::{Objective, PolicyLoss, SrpoConfig, Twin, Weighting};
+use crate::stages::policy::{GuidanceNorm, Objective, PolicyLoss, SrpoConfig, Twin, Weighting};
 
 /// Steps and batch size of one stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -136,8 +136,14 @@ const BETA_TABLE: &[(&str, f32)] = &[
     ("antmaze-large-diverse", 0.05),
 ];
 
-/// β when the task is not in upstream's table.
+/// β in Q units (no guidance normalisation) when the task is not in upstream's table.
 pub const DEFAULT_BETA: f32 = 0.05;
+
+/// β of the default outside AntMaze, where ∇ₐQ is divided by its batch RMS
+/// ([`GuidanceNorm::Batch`]): the critic pushes with a tenth of the unit-variance score term's
+/// scale whatever the rewards' units. Upstream's table cannot carry over: its β is in Q units,
+/// tuned per D4RL task (docs/TRAINING.md, "Defaults that follow from the data").
+pub const BATCH_BETA: f32 = 0.1;
 
 /// β of the generated 2D bandits (`bandit-*`; not upstream's): their rewards lie in [0, 1],
 /// so ∇ₐQ is small next to the score term and a larger β lets the policy pick the best mode.
@@ -154,6 +160,16 @@ pub fn beta_for_task(task: &str) -> Option<f32> {
         _ => task,
     };
     BETA_TABLE.iter().find(|(t, _)| *t == base).map(|(_, b)| *b)
+}
+
+/// β when none is given: [`BATCH_BETA`] for batch-normalised guidance, else upstream's
+/// table (its units: Q without normalisation, or per-sample-normalised ∇ₐQ on AntMaze),
+/// [`DEFAULT_BETA`] for a task not in it.
+pub fn default_beta(task: &str, norm: GuidanceNorm) -> f32 {
+    match norm {
+        GuidanceNorm::Batch => BATCH_BETA,
+        GuidanceNorm::Off | GuidanceNorm::Sample => beta_for_task(task).unwrap_or(DEFAULT_BETA),
+    }
 }
 
 /// Whether upstream treats the task as AntMaze (τ 0.9, 4 policy layers, RMS-normalised ∇Q,
@@ -183,8 +199,8 @@ pub struct TrainConfig {
     pub twin: Twin,
     /// Subtract the noise from ε̂.
     pub baseline: bool,
-    /// RMS-normalise ∇ₐQ per sample.
-    pub rms_normalize: bool,
+    /// How ∇ₐQ is normalised.
+    pub guidance_norm: GuidanceNorm,
     /// IQL expectile.
     pub expectile: f32,
     /// Reward rescaling.
@@ -194,20 +210,31 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// Upstream's defaults for `task` under `preset`.
+    /// The defaults for `task` under `preset`: upstream's on AntMaze; elsewhere upstream's but
+    /// for the reward scale ([`RewardScale::Spread`]), batch-normalised guidance and the score
+    /// weighting, which follow from the data rather than from a task name.
     pub fn for_task(task: &str, preset: Preset, seed: u64) -> Self {
         let maze = is_antmaze(task);
+        let guidance_norm = if maze {
+            GuidanceNorm::Sample
+        } else {
+            GuidanceNorm::Batch
+        };
         TrainConfig {
             task: task.to_string(),
             preset: preset.values(),
             seed,
             objective: Objective::Srpo,
             awr: AwrConfig::upstream(maze),
-            beta: beta_for_task(task).unwrap_or(DEFAULT_BETA),
-            weighting: Weighting::Vds,
+            beta: default_beta(task, guidance_norm),
+            weighting: if maze {
+                Weighting::Vds
+            } else {
+                Weighting::Score
+            },
             twin: Twin::Mean,
             baseline: false,
-            rms_normalize: maze,
+            guidance_norm,
             expectile: if maze { 0.9 } else { 0.7 },
             reward_scale: RewardScale::for_task(task),
             policy_layers: if maze { 4 } else { 2 },
@@ -222,7 +249,7 @@ impl TrainConfig {
                 weighting: self.weighting,
                 twin: self.twin,
                 baseline: self.baseline,
-                rms_normalize: self.rms_normalize,
+                guidance_norm: self.guidance_norm,
             }),
             Objective::Bc => PolicyLoss::Bc,
             Objective::Awr => PolicyLoss::Awr(self.awr),
@@ -233,8 +260,8 @@ impl TrainConfig {
     pub fn describe_objective(&self) -> String {
         match self.objective {
             Objective::Srpo => format!(
-                "objective srpo; beta {}; weighting {:?}; twin {:?}; baseline {}",
-                self.beta, self.weighting, self.twin, self.baseline
+                "objective srpo; beta {}; guidance norm {:?}; weighting {:?}; twin {:?}; baseline {}",
+                self.beta, self.guidance_norm, self.weighting, self.twin, self.baseline
             ),
             Objective::Bc => "objective bc".into(),
             Objective::Awr => format!(
@@ -260,10 +287,29 @@ mod tests {
         assert_eq!(beta_for_task("pendulum-medium"), None);
         assert_eq!(beta_for_task("bandit-rings"), Some(BANDIT_BETA));
         let c = TrainConfig::for_task("antmaze-large-play-v2", Preset::Paper, 0);
-        assert!(c.rms_normalize && c.expectile == 0.9 && c.policy_layers == 4);
+        assert!(
+            c.guidance_norm == GuidanceNorm::Sample && c.expectile == 0.9 && c.policy_layers == 4
+        );
         assert_eq!(c.reward_scale, RewardScale::Antmaze);
+        assert_eq!((c.beta, c.weighting), (0.06, Weighting::Vds));
         let c = TrainConfig::for_task("hopper-medium-v2", Preset::Paper, 0);
-        assert!(!c.rms_normalize && c.expectile == 0.7 && c.policy_layers == 2 && c.beta == 0.05);
+        assert!(c.expectile == 0.7 && c.policy_layers == 2);
+        assert_eq!(
+            (c.guidance_norm, c.weighting, c.beta, c.reward_scale),
+            (
+                GuidanceNorm::Batch,
+                Weighting::Score,
+                BATCH_BETA,
+                RewardScale::Spread
+            )
+        );
+        // upstream's locomotion β is reached by turning the normalisation off
+        assert_eq!(default_beta("hopper-medium-v2", GuidanceNorm::Off), 0.05);
+        assert_eq!(default_beta("halfcheetah-medium", GuidanceNorm::Off), 0.2);
+        assert_eq!(
+            default_beta("pendulum-medium", GuidanceNorm::Off),
+            DEFAULT_BETA
+        );
         assert_eq!(
             c.preset.behavior,
             StagePlan {

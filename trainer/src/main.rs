@@ -18,12 +18,12 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use srpo_nn::rng::Rng;
 use srpo_train::TrainError;
-use srpo_train::config::{Preset, TrainConfig, beta_for_task};
+use srpo_train::config::{Preset, TrainConfig, beta_for_task, default_beta};
 use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Dataset, RewardScale};
 use srpo_train::envs::pendulum;
 use srpo_train::run::{RunOptions, StageSel, train};
-use srpo_train::stages::policy::{Objective, Twin, Weighting};
+use srpo_train::stages::policy::{GuidanceNorm, Objective, Twin, Weighting};
 
 /// Datasets generated in Rust.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -37,9 +37,12 @@ enum Builtin {
 /// Stages (SRPO_SPEC §4–§6): a diffusion behaviour model (ScoreNet, ε-MSE on the VP-SDE), an
 /// IQL critic (twin Q, V, expectile, Polyak target), then the deterministic policy extracted
 /// with the score-regularized gradient ω(t)·ε̂ − β·∇ₐQ. The defaults are the official code's
-/// (AdamW 3e-4 wd 0.01 / Adam 3e-4 / Adam 3e-4 with cosine decay; t ~ U[0.02, 0.98], ω = σ²,
-/// no ε baseline, target twin-Q mean; τ 0.7, or 0.9 and RMS-normalised ∇Q and 4 policy layers
-/// when the task name contains "maze"; β from upstream's per-task table). Presets only change
+/// (AdamW 3e-4 wd 0.01 / Adam 3e-4 / Adam 3e-4 with cosine decay; t ~ U[0.02, 0.98],
+/// target twin-Q mean, no ε baseline; τ 0.7, or 0.9 and RMS-normalised ∇Q and 4 policy layers
+/// when the task name contains "maze"). Three defaults follow from the data instead of
+/// upstream's task names (docs/TRAINING.md): rewards divided by the per-step spread
+/// (--reward-scale), ∇ₐQ by its batch RMS with β 0.1 (--guidance-norm), ω = α/σ (--weighting);
+/// AntMaze keeps upstream's. Presets only change
 /// step counts, batch sizes and (tiny) network widths; every flag below that changes the
 /// algorithm says so. --objective bc|awr trains a baseline policy in place of SRPO's (same
 /// data, critic, network and schedule), for tables that show what SRPO adds.
@@ -98,35 +101,41 @@ struct Cli {
     /// AWR's temperature T (default 3, 10 for AntMaze, as upstream).
     #[arg(long)]
     awr_temperature: Option<f32>,
-    /// Temperature β (changes the algorithm's default, which is upstream's per-task table,
-    /// 0.05 for tasks not in it, 0.2 for --bandit).
+    /// Temperature β. Default 0.1 with --guidance-norm batch (the critic's push relative to
+    /// the score term); with `off` or `sample`, upstream's per-task table (0.2 for
+    /// halfcheetah-medium, 0.05 for tasks not in it, 0.2 for --bandit).
     #[arg(long)]
     beta: Option<f32>,
-    /// ω(t) of the score term (upstream --WT; default vds = σ²). On halfcheetah-medium.npz
-    /// `score` reached the data's level where vds stayed far below (docs/TRAINING.md).
-    #[arg(long, value_enum, default_value_t = Weighting::Vds)]
-    weighting: Weighting,
+    /// ω(t) of the score term (upstream --WT, whose default is vds = σ²; ours: score = α/σ,
+    /// vds on AntMaze). `score` weighs the nearly noise-free times most, so the pull back to
+    /// the data grows with how concentrated the data's actions are: on one policy's
+    /// halfcheetah-medium.npz it kept the policy at the data's level where vds left it.
+    #[arg(long, value_enum)]
+    weighting: Option<Weighting>,
     /// How ∇ₐQ combines the critic's twin target heads (upstream: mean).
     #[arg(long, value_enum, default_value_t = Twin::Mean)]
     twin: Twin,
     /// Subtract the noise from ε̂ (the SDS baseline; off upstream by default).
     #[arg(long)]
     baseline: bool,
-    /// RMS-normalise ∇ₐQ per sample: on|off (default: on for AntMaze only, as upstream).
-    #[arg(long)]
-    rms_normalize: Option<Switch>,
+    /// How ∇ₐQ is scaled before β: off (upstream's locomotion), sample (upstream's --regq,
+    /// its AntMaze default) or batch, the default elsewhere: divided by the batch RMS, so β
+    /// means the same whatever the rewards' units. Upstream's D4RL locomotion settings are
+    /// `--reward-scale locomotion --guidance-norm off --weighting vds`.
+    #[arg(long, value_enum)]
+    guidance_norm: Option<GuidanceNorm>,
     /// IQL expectile τ (default 0.7, 0.9 for AntMaze).
     #[arg(long)]
     expectile: Option<f32>,
-    /// Reward scaling (default: by task name, as upstream: antmaze r − 1, else locomotion
-    /// r·1000/(max − min episode return)).
+    /// Reward scaling. Default: `spread`, r / (p99 − p1 of the per-step rewards), so one
+    /// step's rewards span about a unit, the scale IQL's defaults were tuned at; AntMaze
+    /// (by name) gets upstream's r − 1. `locomotion` is upstream's r·1000/(max − min episode
+    /// return): right for D4RL's wide sets (×0.178 on halfcheetah-medium-v2), far too large on
+    /// one policy's narrow returns (×2.91 on halfcheetah-medium.npz, where spread gives ×0.168).
     #[arg(long, value_enum)]
     reward_scale: Option<RewardScale>,
-    /// Multiply the stored rewards by this number instead of --reward-scale's rule. The
-    /// locomotion rule maps the dataset's return range to 1000, which assumes D4RL's wide
-    /// ranges (×0.18 for halfcheetah-medium-v2); a dataset from a single policy has a narrow
-    /// range and gets a far larger factor (×2.91 for halfcheetah-medium.npz here), a critic
-    /// scale IQL's defaults were not tuned for. β (the score weight) is relative to it.
+    /// Multiply the stored rewards by this number instead of --reward-scale's rule (e.g.
+    /// 0.178, what upstream's rule gives D4RL halfcheetah-medium-v2).
     #[arg(long, conflicts_with = "reward_scale")]
     reward_factor: Option<f32>,
     /// Divide dataset actions by this to fit the policy's tanh range (default: the largest
@@ -180,12 +189,6 @@ struct Cli {
     /// Print the run report as JSON on stdout.
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum Switch {
-    On,
-    Off,
 }
 
 fn main() -> ExitCode {
@@ -256,11 +259,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         cfg.awr.temperature = t;
     }
-    cfg.weighting = cli.weighting;
+    if let Some(w) = cli.weighting {
+        cfg.weighting = w;
+    }
     cfg.twin = cli.twin;
     cfg.baseline = cli.baseline;
-    if let Some(s) = cli.rms_normalize {
-        cfg.rms_normalize = s == Switch::On;
+    if let Some(n) = cli.guidance_norm {
+        cfg.guidance_norm = n;
+        if cli.beta.is_none() {
+            cfg.beta = default_beta(&task, n);
+        }
     }
     if let Some(t) = cli.expectile {
         if !(0.0..1.0).contains(&t) {
@@ -318,12 +326,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         // one policy's data, whose Q then lives on a scale upstream's β was not tuned for
         eprintln!(
             "srpo-train: the episode returns span less than 1000, so the locomotion rule \
-             multiplies rewards by {:.2}; on data from one policy --reward-factor (e.g. 0.178, \
-             D4RL halfcheetah-medium's) trained better (docs/TRAINING.md)",
+             multiplies rewards by {:.2}; on data from one policy the default --reward-scale \
+             spread trained better (docs/TRAINING.md)",
             data.reward_factor
         );
     }
-    if cfg.objective == Objective::Srpo && cli.beta.is_none() && beta_for_task(&task).is_none() {
+    if cfg.objective == Objective::Srpo
+        && cli.beta.is_none()
+        && cfg.guidance_norm != GuidanceNorm::Batch
+        && beta_for_task(&task).is_none()
+    {
         eprintln!(
             "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
             cfg.beta

@@ -210,6 +210,11 @@ fn stage_settings(stage: &str, cfg: &TrainConfig) -> Vec<(&'static str, String, 
                     ),
                     ("srpo.twin", format!("{:?}", cfg.twin), "--twin"),
                     ("srpo.baseline", cfg.baseline.to_string(), "--baseline"),
+                    (
+                        "srpo.guidance_norm",
+                        format!("{:?}", cfg.guidance_norm),
+                        "--guidance-norm",
+                    ),
                 ]),
                 Objective::Bc => {}
                 Objective::Awr => v.push((
@@ -686,6 +691,10 @@ impl VersionWriter<'_> {
         };
         if cfg.objective == Objective::Srpo {
             info.extra.insert("srpo.beta".into(), cfg.beta.to_string());
+            info.extra.insert(
+                "srpo.guidance_norm".into(),
+                format!("{:?}", cfg.guidance_norm),
+            );
         }
         let mut model = ModelFile::new(info, weights);
         model.behavior = Some(self.behavior.clone());
@@ -724,7 +733,9 @@ impl Runner for PolicyRunner<'_> {
         if (k + 1).is_multiple_of(self.save_every) && k + 1 < self.total {
             self.writer.write(&self.st.policy, k + 1)?;
         }
-        Ok((vec![out.loss, out.q_mean], lr))
+        let mut logged = vec![out.loss, out.q_mean];
+        logged.extend(out.dq_rms);
+        Ok((logged, lr))
     }
 
     fn snapshot(&self, k: u64) -> Result<(), TrainError> {
@@ -796,15 +807,11 @@ fn policy_stage(
         save_every: cfg.preset.save_every.max(1),
         total: plan.steps,
     };
-    let report = drive(
-        NAME,
-        &["loss", "q_mean"],
-        &plan,
-        start,
-        opts,
-        false,
-        &mut runner,
-    )?;
+    let columns: &[&str] = match cfg.objective {
+        Objective::Srpo => &["loss", "q_mean", "dq_rms"],
+        Objective::Bc | Objective::Awr => &["loss", "q_mean"],
+    };
+    let report = drive(NAME, columns, &plan, start, opts, false, &mut runner)?;
     runner.writer.write(&runner.st.policy, plan.steps)?;
     let _ = std::fs::remove_file(resume_path(&opts.out, NAME));
     Ok((report, runner.writer.written))

@@ -7,7 +7,9 @@ use nalgebra::{DMatrix, SymmetricEigen};
 use srpo_nn::mixture::GaussianMixture;
 use srpo_nn::tensor::Mat;
 use srpo_nn::vp::VpSchedule;
-use srpo_train::stages::policy::{ActionCritic, SrpoConfig, Twin, Weighting, action_grad, weights};
+use srpo_train::stages::policy::{
+    ActionCritic, GuidanceNorm, SrpoConfig, Twin, Weighting, action_grad, weights,
+};
 
 /// Quadrature points (t, z, weight).
 type Grid = [(f32, f32, f64)];
@@ -78,7 +80,7 @@ fn fixed_point(
         beta,
         weighting: Weighting::Vds,
         baseline: false,
-        rms_normalize: false,
+        guidance_norm: GuidanceNorm::Off,
         twin: Twin::Mean,
     };
     let critic = Quadratic { target: a_tar };

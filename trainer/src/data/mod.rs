@@ -74,17 +74,22 @@ pub enum RewardScale {
     Locomotion,
     /// `r − 1` (upstream `iql_antmaze`).
     Antmaze,
+    /// `r / (p99 − p1)` of the per-step rewards, so one step's rewards span about one unit
+    /// whatever the file holds: upstream's locomotion rule gives that on D4RL's wide sets
+    /// (halfcheetah-medium-v2: ×0.178; this rule ×0.168 on `halfcheetah-medium.npz`, where the
+    /// locomotion rule, fed one policy's narrow returns, gives ×2.91).
+    Spread,
     /// Rewards as stored.
     None,
 }
 
 impl RewardScale {
-    /// Upstream's rule: AntMaze by name, locomotion for everything else.
+    /// AntMaze by name (upstream's rule); the per-step spread for everything else.
     pub fn for_task(task: &str) -> Self {
         if task.contains("antmaze") {
             RewardScale::Antmaze
         } else {
-            RewardScale::Locomotion
+            RewardScale::Spread
         }
     }
 }
@@ -257,6 +262,11 @@ impl Dataset {
         match scale {
             RewardScale::None => {}
             RewardScale::Antmaze => self.rew.iter_mut().for_each(|r| *r -= 1.0),
+            RewardScale::Spread => {
+                // constant rewards make Q constant: any factor trains the same
+                let spread = step_spread(&self.rew);
+                self.multiply_rewards(if spread > 0.0 { 1.0 / spread } else { 1.0 });
+            }
             RewardScale::Locomotion => {
                 let (lo, hi) = return_range(&self.rew, &self.done, 1000).ok_or_else(|| {
                     DataError::Content {
@@ -280,6 +290,19 @@ impl Dataset {
             }
         }
         Ok(())
+    }
+}
+
+/// The 1st-to-99th percentile range of per-step rewards, or the full range when that is zero
+/// (sparse rewards: fewer than 1 % of steps pay).
+pub fn step_spread(rew: &[f32]) -> f32 {
+    let mut sorted = rew.to_vec();
+    sorted.sort_by(f32::total_cmp);
+    let at = |q: f64| sorted[((sorted.len() - 1) as f64 * q).round() as usize];
+    match sorted.len() {
+        0 => 0.0,
+        _ if at(0.99) > at(0.01) => at(0.99) - at(0.01),
+        n => sorted[n - 1] - sorted[0],
     }
 }
 
@@ -379,6 +402,29 @@ mod tests {
         let a = Dataset::from_arrays(p, &arrays(6, &[], &[]), RewardScale::Antmaze, Some(1.0))
             .expect("valid");
         assert_eq!(a.rew[0], -1.0);
+    }
+
+    #[test]
+    fn spread_scaling_maps_the_per_step_percentile_range_to_one() {
+        let p = Path::new("t.npz");
+        let mut m = arrays(201, &[], &[]);
+        // rewards 0..199 (the last row is dropped): p1 = 2, p99 = 197
+        let d = Dataset::from_arrays(p, &m, RewardScale::Spread, None).expect("valid");
+        assert!(
+            (d.reward_factor - 1.0 / 195.0).abs() < 1e-6,
+            "{}",
+            d.reward_factor
+        );
+        // sparse: one step in 200 pays 5, so the percentiles agree and the full range is used
+        m.get_mut("rewards").expect("rewards").data =
+            (0..201).map(|i| if i == 7 { 5.0 } else { 0.0 }).collect();
+        let d = Dataset::from_arrays(p, &m, RewardScale::Spread, None).expect("valid");
+        assert_eq!(d.reward_factor, 0.2);
+        // constant rewards are left alone
+        m.get_mut("rewards").expect("rewards").data = vec![3.0; 201];
+        let d = Dataset::from_arrays(p, &m, RewardScale::Spread, None).expect("valid");
+        assert_eq!((d.reward_factor, d.rew[0]), (1.0, 3.0));
+        assert_eq!(step_spread(&[]), 0.0);
     }
 
     #[test]

@@ -49,6 +49,20 @@ pub enum Twin {
     Min,
 }
 
+/// How ∇ₐQ is scaled before β multiplies it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GuidanceNorm {
+    /// As the critic gives it: β is in the units of Q, so it depends on the reward scale.
+    Off,
+    /// Each sample's ∇ₐQ divided by its own RMS (upstream's `--regq`, its AntMaze default):
+    /// only the direction is kept.
+    Sample,
+    /// The batch's ∇ₐQ divided by the batch RMS: β is the critic's push relative to the
+    /// unit-variance score term whatever the reward scale, and states where Q is steeper are
+    /// still pushed harder.
+    Batch,
+}
+
 /// What the SRPO gradient depends on besides the networks.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SrpoConfig {
@@ -58,8 +72,8 @@ pub struct SrpoConfig {
     pub weighting: Weighting,
     /// Subtract z from ε̂ (the SDS baseline; off in upstream's default).
     pub baseline: bool,
-    /// Normalise ∇ₐQ per sample by its RMS (upstream: AntMaze only).
-    pub rms_normalize: bool,
+    /// How ∇ₐQ is normalised.
+    pub guidance_norm: GuidanceNorm,
     /// How the twin heads combine.
     pub twin: Twin,
 }
@@ -81,6 +95,9 @@ pub struct SrpoGrad {
     pub action_grad: Mat,
     /// Mean Q over the batch (for logging).
     pub q_mean: f32,
+    /// RMS of ∇ₐQ over the batch before any normalisation: how hard the critic pushes, in
+    /// the units β multiplies (for logging).
+    pub dq_rms: f32,
 }
 
 /// What SRPO needs from a critic: ∇ₐQ(s, a) and the mean Q, per sample.
@@ -156,12 +173,19 @@ pub fn action_grad(
     if cfg.baseline {
         eps -= z;
     }
-    if cfg.rms_normalize {
-        for mut col in g.column_iter_mut() {
-            // upstream divides without an epsilon (NaN for a zero gradient); ours adds 1e-12
-            let rms = (col.iter().map(|v| v * v).sum::<f32>() / col.len() as f32 + 1e-12).sqrt();
-            col /= rms;
+    let dq_rms = (g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / g.len().max(1) as f64)
+        .sqrt() as f32;
+    // upstream divides without an epsilon (NaN for a zero gradient); ours adds 1e-12
+    match cfg.guidance_norm {
+        GuidanceNorm::Off => {}
+        GuidanceNorm::Sample => {
+            for mut col in g.column_iter_mut() {
+                let rms =
+                    (col.iter().map(|v| v * v).sum::<f32>() / col.len() as f32 + 1e-12).sqrt();
+                col /= rms;
+            }
         }
+        GuidanceNorm::Batch => g /= (dq_rms * dq_rms + 1e-12).sqrt(),
     }
     let mut grad = Mat::zeros(a.nrows(), b);
     let mut loss = 0.0f64;
@@ -180,6 +204,7 @@ pub fn action_grad(
         w: w.to_vec(),
         action_grad: grad,
         q_mean,
+        dq_rms,
     }
 }
 
@@ -252,6 +277,8 @@ pub struct PolicyStep {
     pub loss: f32,
     /// Mean over the batch of the target heads' mean Q at the policy's actions.
     pub q_mean: f32,
+    /// SRPO only: the batch RMS of ∇ₐQ before normalisation ([`SrpoGrad::dq_rms`]).
+    pub dq_rms: Option<f32>,
 }
 
 /// The policy being extracted, its optimiser and schedule.
@@ -306,7 +333,7 @@ impl PolicyStage {
             beta,
             weighting: Weighting::Vds,
             baseline: false,
-            rms_normalize: false,
+            guidance_norm: GuidanceNorm::Off,
             twin: Twin::Mean,
         };
         Self::new(
@@ -339,6 +366,7 @@ impl PolicyStage {
                 PolicyStep {
                     loss: g.loss,
                     q_mean: g.q_mean,
+                    dq_rms: Some(g.dq_rms),
                 }
             }
             PolicyLoss::Bc => regression_step(&mut self.policy, critic, s, a, None),
@@ -371,6 +399,7 @@ fn regression_step(
     PolicyStep {
         loss,
         q_mean: (q_sum / s.ncols() as f64) as f32,
+        dq_rms: None,
     }
 }
 
@@ -424,5 +453,68 @@ mod tests {
         let (mean, _) = critic.dq_da(&a, &s, Twin::Mean);
         let (min, _) = critic.dq_da(&a, &s, Twin::Min);
         assert!((mean - min).abs().max() > 1e-3, "the heads differ");
+    }
+
+    /// A critic whose Q is `scale`·Σ c_ij a_ij: ∇ₐQ = scale · c, with per-sample magnitudes
+    /// that differ.
+    struct Linear {
+        c: Mat,
+        scale: f32,
+    }
+
+    impl ActionCritic for Linear {
+        fn dq_da(&self, _a: &Mat, _s: &Mat, _twin: Twin) -> (Mat, f32) {
+            (&self.c * self.scale, 0.0)
+        }
+    }
+
+    /// A noise predictor that always predicts zero, so the action gradient is −β g alone.
+    struct Silent;
+
+    impl NoisePredictor for Silent {
+        fn predict_noise(&self, a_t: &Mat, _t: &[f32], _s: &Mat) -> Mat {
+            Mat::zeros(a_t.nrows(), a_t.ncols())
+        }
+    }
+
+    #[test]
+    fn batch_normalised_guidance_ignores_the_reward_scale_and_keeps_relative_strengths() {
+        let c = Mat::from_row_slice(2, 3, &[1.0, 0.0, 3.0, 1.0, 2.0, -4.0]);
+        let (a, s, z) = (Mat::zeros(2, 3), Mat::zeros(1, 3), Mat::zeros(2, 3));
+        let grad = |norm, scale| {
+            let cfg = SrpoConfig {
+                beta: 0.5,
+                weighting: Weighting::Vds,
+                baseline: false,
+                guidance_norm: norm,
+                twin: Twin::Mean,
+            };
+            let critic = Linear {
+                c: c.clone(),
+                scale,
+            };
+            action_grad(&a, &s, &[0.5; 3], &z, &[1.0; 3], &Silent, &critic, &cfg)
+        };
+        let rms = (c.iter().map(|v| v * v).sum::<f32>() / 6.0).sqrt();
+        for norm in [GuidanceNorm::Off, GuidanceNorm::Sample, GuidanceNorm::Batch] {
+            let (one, many) = (grad(norm, 1.0), grad(norm, 1000.0));
+            assert!((one.dq_rms - rms).abs() < 1e-5 && (many.dq_rms - 1000.0 * rms).abs() < 1e-2);
+            let invariant = (one.action_grad.clone() - many.action_grad.clone())
+                .abs()
+                .max()
+                < 1e-5;
+            assert_eq!(invariant, norm != GuidanceNorm::Off, "{norm:?}");
+        }
+        let batch = grad(GuidanceNorm::Batch, 7.0).action_grad;
+        let sample = grad(GuidanceNorm::Sample, 7.0).action_grad;
+        for j in 0..3 {
+            // batch: −β c / rms(c), so sample 2 (|c| = 5) is still pushed hardest
+            for i in 0..2 {
+                assert!((batch[(i, j)] + 0.5 * c[(i, j)] / rms).abs() < 1e-5);
+            }
+            // sample: each column has unit RMS
+            let col_rms = (sample.column(j).norm_squared() / 2.0).sqrt();
+            assert!((col_rms - 0.5).abs() < 1e-5, "column {j}: {col_rms}");
+        }
     }
 }
