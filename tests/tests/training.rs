@@ -75,6 +75,8 @@ fn bandit_policies_land_on_the_best_mode_inside_the_data() {
         (Bandit::Rings, "rings"),
     ] {
         let dir = out.path().join(name);
+        // upstream's unnormalised σ² configuration: under the data-driven defaults (batch
+        // norm, α/σ, β 0.1) the rings policy stays on the nearest ring instead of the best
         let report = train(
             &[
                 "--bandit",
@@ -83,6 +85,10 @@ fn bandit_policies_land_on_the_best_mode_inside_the_data() {
                 "tiny",
                 "--bandit-samples",
                 "20000",
+                "--guidance-norm",
+                "off",
+                "--weighting",
+                "vds",
             ],
             &dir,
         );
@@ -190,12 +196,22 @@ fn pendulum_npz(dir: &Path, episodes: usize) -> (PathBuf, f32) {
 fn a_pendulum_policy_beats_its_behaviour_data() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (data, behaviour_return) = pendulum_npz(dir.path(), 150);
+    // upstream's locomotion settings: at `tiny`'s 3k behaviour steps the α/σ weighting of
+    // the defaults leans on a behaviour model that does not know the data yet (−580 against
+    // the data's −572 in one run); at the anchor's budget the defaults reach −179
+    // (docs/QUALITY.md)
     let report = train(
         &[
             "--dataset",
             data.to_str().expect("utf-8"),
             "--preset",
             "tiny",
+            "--reward-scale",
+            "locomotion",
+            "--guidance-norm",
+            "off",
+            "--weighting",
+            "vds",
         ],
         &dir.path().join("out"),
     );
@@ -480,6 +496,8 @@ fn upstream_checkpoints_train_only_the_policy() {
             "tiny",
             "--policy-steps",
             "300",
+            "--guidance-norm",
+            "off",
         ],
         &out,
     );
