@@ -521,6 +521,10 @@ fn upstream_checkpoints_train_only_the_policy() {
         model.info.extra["srpo.beta"], "0.05",
         "hopper-medium-v2's β from the table"
     );
+    // every setting of the policy stage, as its stage file records it
+    assert_eq!(model.info.extra["srpo.guidance_norm"], "Off");
+    assert_eq!(model.info.extra["srpo.weighting"], "Score");
+    assert_eq!(model.info.extra["srpo.baseline"], "false");
     let upstream = read_state_dict(&behavior).expect("pth");
     let prov = model.info.provenance.clone().unwrap_or_default();
     assert!(

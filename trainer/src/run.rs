@@ -185,12 +185,15 @@ fn stage_meta(
         ("srpo.step".into(), step.to_string()),
         ("srpo.tool".into(), tool()),
     ]);
-    meta.extend(
-        stage_settings(stage, cfg)
-            .into_iter()
-            .map(|(key, value, _)| (key.to_owned(), value)),
-    );
+    meta.extend(settings_meta(stage, cfg));
     meta
+}
+
+/// [`stage_settings`] as metadata entries: stage files and model files record them alike.
+fn settings_meta(stage: &str, cfg: &TrainConfig) -> impl Iterator<Item = (String, String)> {
+    stage_settings(stage, cfg)
+        .into_iter()
+        .map(|(key, value, _)| (key.to_owned(), value))
 }
 
 /// The settings a stage's weights depend on besides the dataset, as (metadata key, value,
@@ -678,7 +681,6 @@ impl VersionWriter<'_> {
             provenance: Some(provenance),
             extra: BTreeMap::from([
                 (ACTION_SCALE_KEY.into(), self.data.action_scale.to_string()),
-                ("srpo.objective".into(), cfg.objective.name().into()),
                 ("srpo.policy_step".into(), step.to_string()),
                 // the critic inside is in these units (β and Q values are relative to it)
                 (
@@ -689,13 +691,8 @@ impl VersionWriter<'_> {
                 ("srpo.task".into(), cfg.task.clone()),
             ]),
         };
-        if cfg.objective == Objective::Srpo {
-            info.extra.insert("srpo.beta".into(), cfg.beta.to_string());
-            info.extra.insert(
-                "srpo.guidance_norm".into(),
-                format!("{:?}", cfg.guidance_norm),
-            );
-        }
+        // the policy stage's own settings, written where its stage file writes them
+        info.extra.extend(settings_meta("policy", cfg));
         let mut model = ModelFile::new(info, weights);
         model.behavior = Some(self.behavior.clone());
         model.critic = Some(self.critic.clone());

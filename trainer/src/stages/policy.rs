@@ -173,19 +173,16 @@ pub fn action_grad(
     if cfg.baseline {
         eps -= z;
     }
-    let dq_rms = (g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / g.len().max(1) as f64)
-        .sqrt() as f32;
+    let batch_ms = mean_square(g.iter());
     // upstream divides without an epsilon (NaN for a zero gradient); ours adds 1e-12
     match cfg.guidance_norm {
         GuidanceNorm::Off => {}
         GuidanceNorm::Sample => {
             for mut col in g.column_iter_mut() {
-                let rms =
-                    (col.iter().map(|v| v * v).sum::<f32>() / col.len() as f32 + 1e-12).sqrt();
-                col /= rms;
+                col /= (mean_square(col.iter()) + 1e-12).sqrt();
             }
         }
-        GuidanceNorm::Batch => g /= (dq_rms * dq_rms + 1e-12).sqrt(),
+        GuidanceNorm::Batch => g /= (batch_ms + 1e-12).sqrt(),
     }
     let mut grad = Mat::zeros(a.nrows(), b);
     let mut loss = 0.0f64;
@@ -204,8 +201,14 @@ pub fn action_grad(
         w: w.to_vec(),
         action_grad: grad,
         q_mean,
-        dq_rms,
+        dq_rms: batch_ms.sqrt(),
     }
+}
+
+/// The mean of the squares, summed in f64 (a batch's gradient has thousands of entries).
+fn mean_square<'a>(v: impl ExactSizeIterator<Item = &'a f32>) -> f32 {
+    let n = v.len().max(1);
+    (v.map(|x| f64::from(*x).powi(2)).sum::<f64>() / n as f64) as f32
 }
 
 /// The SRPO surrogate loss for fixed `t` and `z` at the policy's actions; back-propagates
