@@ -57,23 +57,51 @@ pub fn new_hist() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("constant histogram bounds")
 }
 
+/// Per-step times of an evaluation, in nanoseconds.
+pub struct StepTimes {
+    /// The client's round trip (request to answer).
+    pub round_trip: Histogram<u64>,
+    /// The server's own time per request (its answers' `compute_ns`): what the policy costs,
+    /// without the transport and the client's language.
+    pub server: Histogram<u64>,
+}
+
+impl StepTimes {
+    /// Empty histograms ([`new_hist`]).
+    pub fn new() -> StepTimes {
+        StepTimes {
+            round_trip: new_hist(),
+            server: new_hist(),
+        }
+    }
+}
+
+impl Default for StepTimes {
+    fn default() -> Self {
+        StepTimes::new()
+    }
+}
+
 /// Pendulum-v1 episodes (Rust dynamics; episode i reset from seed 1001 + i) with every action
-/// from `client`, scaled by `scale` (the model's `srpo.action_scale`); each round trip goes
-/// into `hist`. Returns the mean and standard deviation of the return, or the first failed
+/// from `client`, scaled by `scale` (the model's `srpo.action_scale`); each step's times go
+/// into `times`. Returns the mean and standard deviation of the return, or the first failed
 /// request.
 pub fn pendulum_episodes(
     client: &mut PolicyClient,
     episodes: usize,
     scale: f32,
-    hist: &mut Histogram<u64>,
+    times: &mut StepTimes,
 ) -> Result<(f32, f32)> {
     let mut failure = None;
     let (mean, std) = srpo_train::envs::pendulum::evaluate(episodes, 1001, |o| {
         let mut act = [0f32; MAX_ACT];
         let t = Instant::now();
         match client.act_into(&o, &mut act) {
-            Ok(_) => {
-                hist.saturating_record(t.elapsed().as_nanos() as u64);
+            Ok(answer) => {
+                times
+                    .round_trip
+                    .saturating_record(t.elapsed().as_nanos() as u64);
+                times.server.saturating_record(answer.server_ns.max(1));
                 act[0] * scale
             }
             Err(e) => {

@@ -141,7 +141,11 @@ fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redo
             assert!(r["return_std"].as_f64().is_some_and(|s| s >= 0.0), "{r}");
             assert!(r["normalized_score"].is_null(), "no D4RL reference: {r}");
             assert!(r["train_s"].as_f64().is_some_and(|t| t > 0.0), "{r}");
-            assert!(r["latency_p50_us"].as_f64().is_some_and(|l| l > 0.0), "{r}");
+            let round_trip = r["latency_p50_us"].as_f64().unwrap_or(f64::NAN);
+            assert!(round_trip > 0.0, "{r}");
+            // the server's own time per request lies inside each round trip
+            let server = r["server_p50_us"].as_f64().unwrap_or(f64::NAN);
+            assert!(server > 0.0 && server <= round_trip, "{r}");
             let policy = r["policy"].as_str().unwrap_or_default().to_owned();
             (policy, r["seed"].as_u64().unwrap_or(u64::MAX))
         })
@@ -177,7 +181,10 @@ fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redo
     }
     let md = std::fs::read_to_string(out.path().join("report.md")).unwrap_or_default();
     assert!(
-        md.contains("| idql | 1 |") && md.contains("(shared)"),
+        md.contains("| idql | 1 |")
+            && md.contains("(shared)")
+            && md.contains("Server time per request against SRPO's: ")
+            && md.contains(" idql "),
         "{md}"
     );
     let png = std::fs::read(out.path().join("quality.png")).unwrap_or_else(|e| panic!("{e}"));

@@ -24,7 +24,7 @@ use clap::{Parser, Subcommand};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
-use srpo_benches::{new_hist, pendulum_episodes, sibling_bin, spawn, stop};
+use srpo_benches::{StepTimes, new_hist, pendulum_episodes, sibling_bin, spawn, stop};
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
 use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
@@ -854,10 +854,10 @@ fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Qua
         let (service, root) = ctx.next_service("eval")?;
         let child = spawn(ctx.server(&service, &root, "block", kind, cli.sampler_threads))?;
         let opts = ctx.client_options(&root, WaitMode::Block, ClientOptions::default().block_spin);
-        let mut hist = new_hist();
+        let mut times = StepTimes::new();
         let result = PolicyClient::connect(&service, &opts)
             .map_err(anyhow::Error::from)
-            .and_then(|mut c| pendulum_episodes(&mut c, cli.episodes, scale, &mut hist))
+            .and_then(|mut c| pendulum_episodes(&mut c, cli.episodes, scale, &mut times))
             .with_context(|| format!("{} on {env}", kind.name()));
         stop(child);
         let (mean, std) = result?;
@@ -867,7 +867,7 @@ fn evaluate(ctx: &mut Ctx, rows: &[Row], cli: &Cli, env: &str) -> Result<Vec<Qua
             mean,
             std,
             episodes: cli.episodes,
-            hist,
+            hist: times.round_trip,
         });
     }
     Ok(out)

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Parser;
 use serde_json::{Value, json};
-use srpo_benches::{new_hist, pendulum_episodes, sibling_bin, spawn, stop};
+use srpo_benches::{StepTimes, pendulum_episodes, sibling_bin, spawn, stop};
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::ModelFile;
 use srpo_plots::{Bar, Scale, bar_chart};
@@ -106,6 +106,8 @@ struct Eval {
     return_std: f64,
     normalized: Option<f64>,
     latency_p50_us: f64,
+    /// The server's own p50 time per request (None in records written before it was kept).
+    server_p50_us: Option<f64>,
 }
 
 impl Eval {
@@ -115,6 +117,7 @@ impl Eval {
             "return_std": self.return_std,
             "normalized_score": self.normalized,
             "latency_p50_us": self.latency_p50_us,
+            "server_p50_us": self.server_p50_us,
         })
     }
 
@@ -124,6 +127,7 @@ impl Eval {
             return_std: v["return_std"].as_f64()?,
             normalized: v["normalized_score"].as_f64(),
             latency_p50_us: v["latency_p50_us"].as_f64()?,
+            server_p50_us: v["server_p50_us"].as_f64(),
         })
     }
 }
@@ -307,13 +311,14 @@ impl Ctx<'_> {
                 .map_err(|e| anyhow!("model metadata {ACTION_SCALE_KEY}: {e}"))?,
             None => 1.0,
         };
-        let mut hist = new_hist();
-        let (mean, std) = pendulum_episodes(&mut client, self.cli.episodes, scale, &mut hist)?;
+        let mut times = StepTimes::new();
+        let (mean, std) = pendulum_episodes(&mut client, self.cli.episodes, scale, &mut times)?;
         Ok(Eval {
             return_mean: f64::from(mean),
             return_std: f64::from(std),
             normalized: None,
-            latency_p50_us: hist.value_at_quantile(0.5) as f64 / 1e3,
+            latency_p50_us: times.round_trip.value_at_quantile(0.5) as f64 / 1e3,
+            server_p50_us: Some(times.server.value_at_quantile(0.5) as f64 / 1e3),
         })
     }
 
@@ -361,8 +366,28 @@ impl Ctx<'_> {
             latency_p50_us: v["latency_us"]["p50"]
                 .as_f64()
                 .ok_or_else(|| anyhow!("srpo-eval's report has no latency"))?,
+            server_p50_us: v["server_compute_us"]["p50"].as_f64(),
         })
     }
+}
+
+/// A sentence comparing each policy's server time with SRPO's, or nothing without SRPO's.
+fn server_ratios(servers: &[(String, f64)]) -> String {
+    let Some(&(_, srpo)) = servers.iter().find(|(p, _)| p == "srpo") else {
+        return String::new();
+    };
+    let others: Vec<String> = servers
+        .iter()
+        .filter(|(p, _)| p != "srpo")
+        .map(|(p, v)| format!("{p} {:.0}×", v / srpo.max(1e-3)))
+        .collect();
+    if others.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\nServer time per request against SRPO's: {}.\n",
+        others.join(", ")
+    )
 }
 
 /// The preset as srpo-train's command line spells it.
@@ -546,6 +571,7 @@ fn report(
                 "normalized_score": r.eval.normalized,
                 "train_s": r.train_s,
                 "latency_p50_us": r.eval.latency_p50_us,
+                "server_p50_us": r.eval.server_p50_us,
             })
         })
         .collect();
@@ -561,7 +587,10 @@ fn report(
     let mut md = format!(
         "# Quality: {} on {}\n\n{} episodes per policy and seed (seeds 1001 + i), through \
          srpo-server in block mode; `--preset {}`{}. Mean ± std over seeds of each seed's mean \
-         return{}.\n\n| policy | seeds | return | {}p50 µs per step | train s |\n|---|---:|---:|{}---:|---:|\n",
+         return{}. Per step: the p50 of the client's round trip (environment step excluded) and of \
+         the server's own time per request (the answers' compute time).\n\n| policy | seeds | \
+         return | {}p50 µs per step | server µs per request | train s |\n\
+         |---|---:|---:|{}---:|---:|---:|\n",
         ctx.dataset,
         ctx.env,
         cli.episodes,
@@ -580,6 +609,7 @@ fn report(
         if normalized { "---:|" } else { "" },
     );
     let mut bars = Vec::new();
+    let mut servers: Vec<(String, f64)> = Vec::new();
     for p in &policies {
         let mine: Vec<&Row> = rows.iter().filter(|r| r.policy == *p).collect();
         let (ret, ret_sd) = mean_std(&mine.iter().map(|r| r.eval.return_mean).collect::<Vec<_>>());
@@ -589,6 +619,11 @@ fn report(
                 .map(|r| r.eval.latency_p50_us)
                 .collect::<Vec<_>>(),
         );
+        let server = mine
+            .iter()
+            .map(|r| r.eval.server_p50_us)
+            .collect::<Option<Vec<f64>>>()
+            .map(|v| mean_std(&v).0);
         let (train, _) = mean_std(&mine.iter().map(|r| r.train_s).collect::<Vec<_>>());
         let norm = mine
             .iter()
@@ -602,7 +637,11 @@ fn report(
         if let Some((n, sd)) = norm.filter(|_| normalized) {
             md.push_str(&format!("{n:.1} ± {sd:.1} | "));
         }
-        md.push_str(&format!("{lat:.1} | {train:.0} |\n"));
+        let server_cell = server.map_or_else(|| "—".to_string(), |v| format!("{v:.1}"));
+        md.push_str(&format!("{lat:.1} | {server_cell} | {train:.0} |\n"));
+        if let Some(v) = server {
+            servers.push((p.to_string(), v));
+        }
         let (value, error) = norm.filter(|_| normalized).unwrap_or((ret, ret_sd));
         bars.push(Bar {
             label: p.to_string(),
@@ -610,6 +649,7 @@ fn report(
             error,
         });
     }
+    md.push_str(&server_ratios(&servers));
     md.push_str("\nWall time per stage (seconds): ");
     let mut parts: Vec<String> = shared_s
         .iter()

@@ -70,6 +70,9 @@ class PolicyClient:
         self._names = service_names(service)
         self._seq = 0
         self._last_request = 0.0
+        #: The server's own time for the last answer, in nanoseconds (its `compute_ns`): what
+        #: the policy cost, without the transport and Python.
+        self.last_compute_ns = 0
         self._ports = []
         self._svc = self._client = self._notifier = self._listener = None
         try:
@@ -205,6 +208,7 @@ class PolicyClient:
         if r.status != Status.OK:
             cls = _REJECTED.get(r.status, errors.Rejected)
             raise cls(r.status, Status.name(r.status))
+        self.last_compute_ns = int(r.compute_ns)
         return np.frombuffer(r.action, dtype=np.float32, count=r.act_len).copy(), int(r.model_version)
 
     def _server_check(self) -> errors.ClientError:

@@ -6,7 +6,8 @@ Seeds follow the evaluation protocol: episode i is reset with seed 1001 + i. The
 action (the policy's tanh output in [-1, 1]) is scaled by the environment's action bound
 (`--action-scale env`, as srpo-train scales datasets whose actions exceed 1) unless a number
 is given. Reports mean ± std return, the D4RL-normalized score where reference scores are
-known, the model version(s) that answered and client-side latency percentiles per step.
+known, the model version(s) that answered, client-side latency percentiles per step and the
+server's own time per request (the answers' compute time).
 """
 
 import argparse
@@ -49,7 +50,7 @@ def run(args) -> dict:
     env = gym.make(args.env)
     high = np.asarray(env.action_space.high, dtype=np.float64)
     scale = high if args.action_scale == "env" else float(args.action_scale)
-    returns, versions, latency = [], set(), []
+    returns, versions, latency, compute = [], set(), [], []
     with PolicyClient(
         args.service,
         wait=args.wait,
@@ -67,6 +68,7 @@ def run(args) -> dict:
                 t = time.perf_counter()
                 action, version = client.act(obs)
                 latency.append(time.perf_counter() - t)
+                compute.append(client.last_compute_ns * 1e-9)
                 versions.add(version)
                 obs, reward, terminated, truncated, _ = env.step(
                     np.clip(action * scale, env.action_space.low, env.action_space.high)
@@ -87,6 +89,7 @@ def run(args) -> dict:
         "normalized_score": normalized_score(args.env, mean),
         "model_versions": sorted(versions),
         "latency_us": {"p50": percentile_us(latency, 50), "p99": percentile_us(latency, 99)},
+        "server_compute_us": {"p50": percentile_us(compute, 50), "p99": percentile_us(compute, 99)},
         "wait": args.wait,
     }
 
@@ -127,11 +130,11 @@ def main(argv=None) -> int:
         print(json.dumps(report))
     else:
         norm = report["normalized_score"]
-        lat = report["latency_us"]
+        lat, srv = report["latency_us"], report["server_compute_us"]
         print(
             f"{args.env}: return {report['return_mean']:.1f} ± {report['return_std']:.1f} over {args.episodes} episodes"
             + (f", D4RL-normalized {norm:.1f}" if norm is not None else "")
-            + f"; model versions {report['model_versions']}; latency per step p50 {lat['p50']:.1f} µs, p99 {lat['p99']:.1f} µs ({args.wait})"
+            + f"; model versions {report['model_versions']}; latency per step p50 {lat['p50']:.1f} µs, p99 {lat['p99']:.1f} µs ({args.wait}); server p50 {srv['p50']:.1f} µs"
         )
     return 0
 

@@ -44,6 +44,8 @@ def test_srpo_eval_on_pendulum_reports_return_versions_and_latency(pendulum_mode
         assert report["normalized_score"] is None  # no D4RL reference for Pendulum
         assert report["model_versions"] and all(v >= 1 for v in report["model_versions"])
         assert 0 < report["latency_us"]["p50"] <= report["latency_us"]["p99"]
+        # the server's time per request is inside each round trip
+        assert 0 < report["server_compute_us"]["p50"] <= report["latency_us"]["p50"]
     finally:
         s.stop()
 
