@@ -6,7 +6,7 @@ advantages: the statistics docs/QUALITY.md compares when asking what should set 
 - spread: for N random rows, the RMS over action dimensions of the action differences to the
   K nearest states (observations standardised per dimension), ÷ √2: about the per-dimension
   std of the data's actions at a state (it also counts how far apart the neighbours are);
-- with CRITIC (a trainer critic stage file or a model file): on the same rows, the RMS of
+- with CRITIC (a trainer critic stage file or a model file): on 20 N other random rows, the RMS of
   ∇ₐQ (the mean of the target heads, as SRPO's guidance uses it), std(Q − V), and
   std(Q − V) ÷ (RMS ∇ₐQ × spread), in the critic's reward units.
 
