@@ -276,7 +276,7 @@ fn a_finished_stage_is_reused_only_on_the_same_data_with_the_same_settings() {
         "--policy-steps",
         "100",
     ];
-    train(&short, &out);
+    let first = train(&short, &out);
     let refused = |extra: &[&str]| train_refused(&[&short[..], extra].concat(), &out);
     let err = refused(&["--stage", "policy", "--expectile", "0.95"]);
     assert!(
@@ -318,6 +318,17 @@ fn a_finished_stage_is_reused_only_on_the_same_data_with_the_same_settings() {
         })
         .collect();
     assert_eq!(sources, ["reused", "reused", "trained"], "{report}");
+    // a reused stage reports the training time its file records, not 0
+    let trained_s = first["stages"][0]["train_seconds"]
+        .as_f64()
+        .expect("seconds");
+    let reused_s = report["stages"][0]["train_seconds"]
+        .as_f64()
+        .expect("seconds");
+    assert!(
+        trained_s > 0.0 && reused_s >= trained_s - 0.1,
+        "behaviour trained {trained_s} s, reused as {reused_s} s"
+    );
 }
 
 /// Policy weights of a model file, by tensor, bit for bit.
@@ -384,9 +395,19 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
         stderr.contains("--resume"),
         "tells how to continue:\n{stderr}"
     );
+    let snapshot = split.join("stages/policy.resume.safetensors");
+    let before = std::fs::read(&snapshot).expect("snapshot written");
+
+    // a forgotten --resume is refused, and the snapshot is left as it was
+    let refused = train_refused(&args, &split);
     assert!(
-        split.join("stages/policy.resume.safetensors").exists(),
-        "snapshot written"
+        refused.contains("policy.resume.safetensors") && refused.contains("--resume"),
+        "names the snapshot and the flag:\n{refused}"
+    );
+    assert_eq!(
+        std::fs::read(&snapshot).expect("snapshot kept"),
+        before,
+        "snapshot untouched"
     );
 
     let resumed = train(&[&args[..], &["--resume"]].concat(), &split);
@@ -407,6 +428,10 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
     assert!(
         stages[2]["steps"].as_u64().expect("steps") < 4000,
         "continued, not restarted"
+    );
+    assert!(
+        stages[2]["train_seconds"].as_f64() > stages[2]["seconds"].as_f64(),
+        "the training time counts the interrupted invocation too: {resumed}"
     );
     // provenance: the stages as they were made, not as this invocation's preset says
     let prov = |r: &Value| {

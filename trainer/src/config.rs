@@ -162,13 +162,27 @@ pub fn beta_for_task(task: &str) -> Option<f32> {
     BETA_TABLE.iter().find(|(t, _)| *t == base).map(|(_, b)| *b)
 }
 
-/// β when none is given: [`BATCH_BETA`] for batch-normalised guidance, else upstream's
-/// table (its units: Q without normalisation, or per-sample-normalised ∇ₐQ on AntMaze),
-/// [`DEFAULT_BETA`] for a task not in it.
-pub fn default_beta(task: &str, norm: GuidanceNorm) -> f32 {
+/// Where a default β came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BetaOrigin {
+    /// [`BATCH_BETA`]: batch-normalised guidance needs no table.
+    Normalised,
+    /// Upstream's table, or the bandits' β.
+    Table,
+    /// [`DEFAULT_BETA`]: the task is not in upstream's table (worth a warning).
+    NotInTable,
+}
+
+/// β when none is given and where it came from: [`BATCH_BETA`] for batch-normalised guidance,
+/// else upstream's table (its units: Q without normalisation, or per-sample-normalised ∇ₐQ on
+/// AntMaze), [`DEFAULT_BETA`] for a task not in it.
+pub fn default_beta(task: &str, norm: GuidanceNorm) -> (f32, BetaOrigin) {
     match norm {
-        GuidanceNorm::Batch => BATCH_BETA,
-        GuidanceNorm::Off | GuidanceNorm::Sample => beta_for_task(task).unwrap_or(DEFAULT_BETA),
+        GuidanceNorm::Batch => (BATCH_BETA, BetaOrigin::Normalised),
+        GuidanceNorm::Off | GuidanceNorm::Sample => match beta_for_task(task) {
+            Some(b) => (b, BetaOrigin::Table),
+            None => (DEFAULT_BETA, BetaOrigin::NotInTable),
+        },
     }
 }
 
@@ -226,7 +240,7 @@ impl TrainConfig {
             seed,
             objective: Objective::Srpo,
             awr: AwrConfig::upstream(maze),
-            beta: default_beta(task, guidance_norm),
+            beta: default_beta(task, guidance_norm).0,
             weighting: if maze {
                 Weighting::Vds
             } else {
@@ -304,11 +318,21 @@ mod tests {
             )
         );
         // upstream's locomotion β is reached by turning the normalisation off
-        assert_eq!(default_beta("hopper-medium-v2", GuidanceNorm::Off), 0.05);
-        assert_eq!(default_beta("halfcheetah-medium", GuidanceNorm::Off), 0.2);
+        assert_eq!(
+            default_beta("hopper-medium-v2", GuidanceNorm::Off),
+            (0.05, BetaOrigin::Table)
+        );
+        assert_eq!(
+            default_beta("halfcheetah-medium", GuidanceNorm::Off),
+            (0.2, BetaOrigin::Table)
+        );
         assert_eq!(
             default_beta("pendulum-medium", GuidanceNorm::Off),
-            DEFAULT_BETA
+            (DEFAULT_BETA, BetaOrigin::NotInTable)
+        );
+        assert_eq!(
+            default_beta("pendulum-medium", GuidanceNorm::Batch),
+            (BATCH_BETA, BetaOrigin::Normalised)
         );
         assert_eq!(
             c.preset.behavior,

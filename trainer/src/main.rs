@@ -18,7 +18,7 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use srpo_nn::rng::Rng;
 use srpo_train::TrainError;
-use srpo_train::config::{Preset, TrainConfig, beta_for_task, default_beta};
+use srpo_train::config::{BetaOrigin, Preset, TrainConfig, default_beta};
 use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Dataset, RewardScale};
 use srpo_train::envs::pendulum;
@@ -174,7 +174,8 @@ struct Cli {
     /// Continue unfinished stages from their snapshots in DIR/stages.
     #[arg(long)]
     resume: bool,
-    /// Train every selected stage again even if DIR/stages holds a finished one.
+    /// Train every selected stage again even if DIR/stages holds a finished one or a snapshot
+    /// (an unfinished stage's snapshot is otherwise an error without --resume).
     #[arg(long)]
     retrain: bool,
     /// Seconds between snapshots of a running stage.
@@ -267,7 +268,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     if let Some(n) = cli.guidance_norm {
         cfg.guidance_norm = n;
         if cli.beta.is_none() {
-            cfg.beta = default_beta(&task, n);
+            cfg.beta = default_beta(&task, n).0;
         }
     }
     if let Some(t) = cli.expectile {
@@ -333,8 +334,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
     if cfg.objective == Objective::Srpo
         && cli.beta.is_none()
-        && cfg.guidance_norm != GuidanceNorm::Batch
-        && beta_for_task(&task).is_none()
+        && default_beta(&task, cfg.guidance_norm).1 == BetaOrigin::NotInTable
     {
         eprintln!(
             "srpo-train: task `{task}` is not in upstream's β table; using β = {} (set --beta)",
@@ -396,6 +396,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "source": s.source,
                     "steps": s.steps,
                     "seconds": s.seconds,
+                    "train_seconds": s.train_seconds,
                     "steps_per_sec": s.steps_per_sec(),
                     "final_losses": s.final_losses.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
                 })

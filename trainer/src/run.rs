@@ -50,7 +50,7 @@ pub struct RunOptions {
     pub stage: StageSel,
     /// Continue unfinished stages from their snapshots.
     pub resume: bool,
-    /// Train stages again even when a finished one exists.
+    /// Train stages again even when a finished one or a snapshot exists.
     pub retrain: bool,
     /// Use this behaviour checkpoint (upstream `.pth` or safetensors) instead of training.
     pub behavior_ckpt: Option<PathBuf>,
@@ -79,6 +79,9 @@ pub struct StageReport {
     pub steps: u64,
     /// Wall time of those steps.
     pub seconds: f64,
+    /// Wall time of the stage's training over every invocation (resumed runs included; for a
+    /// reused stage, what its file records; 0 for a given checkpoint).
+    pub train_seconds: f64,
     /// The last logged mean of each loss.
     pub final_losses: Vec<(&'static str, f64)>,
 }
@@ -277,6 +280,8 @@ trait Runner {
     fn step(&mut self, k: u64) -> Result<(Vec<f32>, f32), TrainError>;
     /// Writes the resumable snapshot after `k` steps.
     fn snapshot(&self, k: u64) -> Result<(), TrainError>;
+    /// The stage's data stream.
+    fn stream(&self) -> &Stream<'_>;
 }
 
 /// The state every stage carries besides its networks.
@@ -286,14 +291,32 @@ struct Stream<'a> {
     sampler: Sampler,
     out: &'a Path,
     meta: BTreeMap<String, String>,
+    /// Training seconds of earlier invocations (from the snapshot resumed).
+    prior_s: f64,
+    started: Instant,
 }
 
 impl Stream<'_> {
+    /// Training seconds so far, earlier invocations included.
+    fn train_seconds(&self) -> f64 {
+        self.prior_s + self.started.elapsed().as_secs_f64()
+    }
+
+    /// The common metadata with the training seconds so far.
+    fn meta_now(&self) -> BTreeMap<String, String> {
+        let mut meta = self.meta.clone();
+        meta.insert(
+            TRAIN_SECONDS_KEY.into(),
+            format!("{:.1}", self.train_seconds()),
+        );
+        meta
+    }
+
     /// A snapshot file with the stream state and the common metadata at step `k`.
     fn file(&self, k: u64) -> StageFile {
         let mut f = StageFile {
             tensors: BTreeMap::new(),
-            meta: self.meta.clone(),
+            meta: self.meta_now(),
         };
         f.meta.insert("srpo.step".into(), k.to_string());
         f.put_stream(&self.rng, &self.sampler);
@@ -320,6 +343,7 @@ fn drive(
     let mut last_snapshot = Instant::now();
     for k in start..plan.steps {
         let (losses, lr) = runner.step(k)?;
+        debug_assert_eq!(losses.len(), columns.len(), "{stage}: one value per column");
         if let Some((i, _)) = losses.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(TrainError::Diverged {
                 stage,
@@ -359,17 +383,25 @@ fn drive(
         weights: format!("{}x{}", plan.steps, plan.batch),
         steps,
         seconds,
+        train_seconds: runner.stream().train_seconds(),
         final_losses,
     })
 }
 
-fn reused(stage: &'static str, how: &str, path: &Path, weights: String) -> StageReport {
+fn reused(
+    stage: &'static str,
+    how: &str,
+    path: &Path,
+    weights: String,
+    train_seconds: f64,
+) -> StageReport {
     StageReport {
         stage,
         source: format!("{how} {}", path.display()),
         weights,
         steps: 0,
         seconds: 0.0,
+        train_seconds,
         final_losses: Vec::new(),
     }
 }
@@ -378,7 +410,8 @@ fn reused(stage: &'static str, how: &str, path: &Path, weights: String) -> Stage
 type Snapshot = (StageFile, PathBuf);
 
 /// Starts a stage's stream fresh, or from its snapshot with `--resume`; returns the stream,
-/// the first step and the snapshot (for the stage's own tensors).
+/// the first step and the snapshot (for the stage's own tensors). A snapshot with neither
+/// `--resume` nor `--retrain` is an error, not silently discarded.
 fn open_stream<'a>(
     stage: &str,
     data: &'a Dataset,
@@ -395,10 +428,20 @@ fn open_stream<'a>(
         sampler,
         out: &opts.out,
         meta: stage_meta(stage, cfg, plan, fp, 0),
+        prior_s: 0.0,
+        started: Instant::now(),
     };
     let path = resume_path(&opts.out, stage);
-    if !opts.resume || !path.exists() {
+    if !path.exists() || (opts.retrain && !opts.resume) {
         return Ok((stream, 0, None));
+    }
+    if !opts.resume {
+        // Starting fresh would overwrite the snapshot at its first save: hours lost to a
+        // forgotten flag.
+        return Err(TrainError::Stage(format!(
+            "{} holds an unfinished {stage} stage: give --resume to continue it, or --retrain to start the stage over",
+            path.display()
+        )));
     }
     let file = StageFile::load(&path)?;
     check_origin(&file, &path, stage, cfg, fp)?;
@@ -408,7 +451,19 @@ fn open_stream<'a>(
         stream.sampler = s;
     }
     let start = file.meta_parse(&path, "srpo.step")?;
+    stream.prior_s = recorded_seconds(&file);
     Ok((stream, start, Some((file, path))))
+}
+
+/// Stage-file metadata: wall seconds the stage has trained, over every invocation.
+const TRAIN_SECONDS_KEY: &str = "srpo.train_seconds";
+
+/// The training seconds a stage file records (0 for files written before they were recorded).
+fn recorded_seconds(file: &StageFile) -> f64 {
+    file.meta
+        .get(TRAIN_SECONDS_KEY)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0)
 }
 
 /// Writes the finished stage and removes its snapshot.
@@ -472,7 +527,7 @@ fn existing<T>(
         let weights = format!("loaded {}", path.display());
         return Ok(Some((
             load(path, sd)?,
-            reused(stage, "loaded", path, weights),
+            reused(stage, "loaded", path, weights, 0.0),
         )));
     }
     let finished = finished_path(&opts.out, stage);
@@ -488,10 +543,8 @@ fn existing<T>(
         key("srpo.batch"),
         key("srpo.seed")
     );
-    Ok(Some((
-        load(&finished, file.tensors)?,
-        reused(stage, "reused", &finished, weights),
-    )))
+    let report = reused(stage, "reused", &finished, weights, recorded_seconds(&file));
+    Ok(Some((load(&finished, file.tensors)?, report)))
 }
 
 /// Only the tensors of the stage's networks (a snapshot also holds optimiser and sampler).
@@ -515,7 +568,7 @@ impl BehaviorRunner<'_> {
                 srpo_model_format::schema::BEHAVIOR_PREFIX,
                 self.st.net.to_tensors(),
             ),
-            meta: self.stream.meta.clone(),
+            meta: self.stream.meta_now(),
         }
     }
 }
@@ -531,6 +584,10 @@ impl Runner for BehaviorRunner<'_> {
         f.tensors.extend(self.weights().tensors);
         f.put_adam("opt", &self.st.opt);
         f.save(&resume_path(self.stream.out, "behavior"))
+    }
+
+    fn stream(&self) -> &Stream<'_> {
+        &self.stream
     }
 }
 
@@ -572,7 +629,7 @@ struct CriticRunner<'a> {
 
 impl CriticRunner<'_> {
     fn weights(&self) -> StageFile {
-        let mut meta = self.stream.meta.clone();
+        let mut meta = self.stream.meta_now();
         meta.insert("srpo.expectile".into(), self.st.config.tau.to_string());
         StageFile {
             tensors: self.st.critic.to_tensors(),
@@ -594,6 +651,10 @@ impl Runner for CriticRunner<'_> {
         f.put_adam("opt_q", &self.st.opt_q);
         f.put_adam("opt_v", &self.st.opt_v);
         f.save(&resume_path(self.stream.out, "critic"))
+    }
+
+    fn stream(&self) -> &Stream<'_> {
+        &self.stream
     }
 }
 
@@ -730,9 +791,7 @@ impl Runner for PolicyRunner<'_> {
         if (k + 1).is_multiple_of(self.save_every) && k + 1 < self.total {
             self.writer.write(&self.st.policy, k + 1)?;
         }
-        let mut logged = vec![out.loss, out.q_mean];
-        logged.extend(out.dq_rms);
-        Ok((logged, lr))
+        Ok((out.values(), lr))
     }
 
     fn snapshot(&self, k: u64) -> Result<(), TrainError> {
@@ -740,6 +799,10 @@ impl Runner for PolicyRunner<'_> {
         self.st.policy.store(&mut f.tensors, "net.");
         f.put_adam("opt", &self.st.opt);
         f.save(&resume_path(self.stream.out, "policy"))
+    }
+
+    fn stream(&self) -> &Stream<'_> {
+        &self.stream
     }
 }
 
@@ -804,10 +867,7 @@ fn policy_stage(
         save_every: cfg.preset.save_every.max(1),
         total: plan.steps,
     };
-    let columns: &[&str] = match cfg.objective {
-        Objective::Srpo => &["loss", "q_mean", "dq_rms"],
-        Objective::Bc | Objective::Awr => &["loss", "q_mean"],
-    };
+    let columns = runner.st.columns();
     let report = drive(NAME, columns, &plan, start, opts, false, &mut runner)?;
     runner.writer.write(&runner.st.policy, plan.steps)?;
     let _ = std::fs::remove_file(resume_path(&opts.out, NAME));

@@ -413,14 +413,15 @@ fn newest_model(dir: &Path) -> Result<ModelFile> {
     ModelFile::read(&path).with_context(|| format!("reading {}", path.display()))
 }
 
-/// Seconds the report says a stage trained (0 when it was reused or loaded).
+/// Seconds the report says a stage took to train, over every invocation that trained it (what
+/// its file records when it was reused; 0 for a given checkpoint).
 fn stage_seconds(report: &Value, stage: &str) -> f64 {
     report["stages"]
         .as_array()
         .into_iter()
         .flatten()
         .filter(|s| s["stage"] == stage)
-        .filter_map(|s| s["seconds"].as_f64())
+        .filter_map(|s| s["train_seconds"].as_f64())
         .sum()
 }
 

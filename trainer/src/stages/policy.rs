@@ -284,6 +284,15 @@ pub struct PolicyStep {
     pub dq_rms: Option<f32>,
 }
 
+impl PolicyStep {
+    /// The values in the order of [`PolicyStage::columns`].
+    pub fn values(&self) -> Vec<f32> {
+        let mut v = vec![self.loss, self.q_mean];
+        v.extend(self.dq_rms);
+        v
+    }
+}
+
 /// The policy being extracted, its optimiser and schedule.
 #[derive(Debug, Clone)]
 pub struct PolicyStage {
@@ -347,6 +356,15 @@ impl PolicyStage {
             PolicyLoss::Srpo(config),
             rng,
         )
+    }
+
+    /// The names of [`PolicyStep::values`] for this objective (the training log's columns):
+    /// SRPO's steps carry `dq_rms`, the regressions' do not.
+    pub fn columns(&self) -> &'static [&'static str] {
+        match self.loss {
+            PolicyLoss::Srpo(_) => &["loss", "q_mean", "dq_rms"],
+            PolicyLoss::Bc | PolicyLoss::Awr(_) => &["loss", "q_mean"],
+        }
     }
 
     /// One Adam step on the states `s` and the data's actions `a` for them (the baselines
