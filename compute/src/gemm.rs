@@ -1,8 +1,9 @@
 //! The training GEMM: `c = alpha · op(a) · op(b) + beta · c` on column-major f32 matrices.
 //!
 //! Products go through matrixmultiply's run-time-dispatched SIMD sgemm (packing both operands,
-//! cache-blocked); large ones are split by columns of the result over the rayon pool, each
-//! column written by one thread in one order, so results do not depend on the thread count.
+//! cache-blocked); large ones are split by columns of the result over the rayon pool, at
+//! whole multiples of the kernel's tile width, so each column is summed in the order one
+//! thread would sum it and results do not depend on the thread count.
 //! One-row and rank-one products (the scalar heads of Q and V) use plain loops instead.
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -61,6 +62,9 @@ pub fn macs_done() -> u64 {
 /// rayon pool.
 const PARALLEL_MACS: usize = 1 << 25;
 
+/// The column split's granularity: a multiple of every sgemm kernel's tile width.
+const SPLIT_COLS: usize = 64;
+
 /// `c = alpha · op(a) · op(b) + beta · c` for `c` of `c_rows` rows, column-major.
 ///
 /// # Panics
@@ -96,7 +100,9 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     } else {
         1
     };
-    let cols_per = n.div_ceil(chunks);
+    // whole multiples of the SIMD kernel's tile width, so that each thread's columns are tiled
+    // as one thread tiles them: a partial tile sums in another order
+    let cols_per = n.div_ceil(chunks).next_multiple_of(SPLIT_COLS);
     let run = |col0: usize, c_cols: &mut [f32]| {
         let cols = c_cols.len() / m;
         let b_off = col0 * csb;
@@ -173,6 +179,9 @@ mod tests {
             (37, 1, 20),
             (1, 1, 5),
             (512, 256, 260),
+            // deep, tall and wide enough for several of the packed blocks
+            (300, 600, 50),
+            (20, 300, 2100),
         ] {
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
                 let (ar, ac) = if ta { (k, m) } else { (m, k) };
@@ -193,6 +202,13 @@ mod tests {
                 let mut c = fill(m * n, 0.3);
                 let c0 = c.clone();
                 gemm(0.5, a, b, 2.0, &mut c, m);
+                // beta 0 never reads c
+                let mut fresh = vec![f32::NAN; m * n];
+                gemm(0.5, a, b, 0.0, &mut fresh, m);
+                assert!(
+                    fresh.iter().all(|v| v.is_finite()),
+                    "{m}x{k}x{n}: c was read"
+                );
                 for j in 0..n {
                     for i in 0..m {
                         let dot: f64 = (0..k)
@@ -208,5 +224,36 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        // above PARALLEL_MACS, so the columns are split; 401 columns split unevenly
+        let (m, k, n) = (300, 300, 401);
+        let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            let mut c = fill(m * n, 0.3);
+            let a = Operand {
+                data: &ad,
+                rows: k,
+                cols: m,
+                transposed: true,
+            };
+            let b = Operand {
+                data: &bd,
+                rows: k,
+                cols: n,
+                transposed: false,
+            };
+            pool.install(|| gemm(1.5, a, b, 0.5, &mut c, m));
+            c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        let one = run(1);
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(3));
     }
 }
