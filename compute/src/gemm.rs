@@ -22,7 +22,23 @@ pub struct Operand<'a> {
     pub transposed: bool,
 }
 
-impl Operand<'_> {
+impl<'a> Operand<'a> {
+    /// `data` as an operand the product sees as `rows × cols`: stored so, or stored as the
+    /// transpose (`cols × rows`) when `transposed`.
+    pub fn seen_as(data: &'a [f32], (rows, cols): (usize, usize), transposed: bool) -> Self {
+        let (rows, cols) = if transposed {
+            (cols, rows)
+        } else {
+            (rows, cols)
+        };
+        Operand {
+            data,
+            rows,
+            cols,
+            transposed,
+        }
+    }
+
     /// `(rows, cols)` of the operand as the product sees it.
     fn dims(&self) -> (usize, usize) {
         if self.transposed {
@@ -184,21 +200,9 @@ mod tests {
             (20, 300, 2100),
         ] {
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-                let (ar, ac) = if ta { (k, m) } else { (m, k) };
-                let (br, bc) = if tb { (n, k) } else { (k, n) };
                 let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
-                let a = Operand {
-                    data: &ad,
-                    rows: ar,
-                    cols: ac,
-                    transposed: ta,
-                };
-                let b = Operand {
-                    data: &bd,
-                    rows: br,
-                    cols: bc,
-                    transposed: tb,
-                };
+                let a = Operand::seen_as(&ad, (m, k), ta);
+                let b = Operand::seen_as(&bd, (k, n), tb);
                 let mut c = fill(m * n, 0.3);
                 let c0 = c.clone();
                 gemm(0.5, a, b, 2.0, &mut c, m);
@@ -237,18 +241,8 @@ mod tests {
                 .build()
                 .expect("pool");
             let mut c = fill(m * n, 0.3);
-            let a = Operand {
-                data: &ad,
-                rows: k,
-                cols: m,
-                transposed: true,
-            };
-            let b = Operand {
-                data: &bd,
-                rows: k,
-                cols: n,
-                transposed: false,
-            };
+            let a = Operand::seen_as(&ad, (m, k), true);
+            let b = Operand::seen_as(&bd, (k, n), false);
             pool.install(|| gemm(1.5, a, b, 0.5, &mut c, m));
             c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         };

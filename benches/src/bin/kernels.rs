@@ -144,20 +144,8 @@ fn main() -> Result<()> {
                     (0..len).map(|i| ((i % 97) as f32 * 0.01).sin()).collect()
                 };
                 let (ad, bd) = (fill(m * k), fill(k * n));
-                let (ar, ac) = if ta { (k, m) } else { (m, k) };
-                let (br, bc) = if tb { (n, k) } else { (k, n) };
-                let a = Operand {
-                    data: &ad,
-                    rows: ar,
-                    cols: ac,
-                    transposed: ta,
-                };
-                let bo = Operand {
-                    data: &bd,
-                    rows: br,
-                    cols: bc,
-                    transposed: tb,
-                };
+                let a = Operand::seen_as(&ad, (m, k), ta);
+                let bo = Operand::seen_as(&bd, (k, n), tb);
                 let mut c = vec![0.0f32; m * n];
                 let s = pool.install(|| time(cli.reps, || gemm::gemm(1.0, a, bo, 0.0, &mut c, m)));
                 let g = 2.0 * (m * k * n) as f64 / s / 1e9;
