@@ -23,6 +23,11 @@ use srpo_train::config::Preset;
 use srpo_train::run::ACTION_SCALE_KEY;
 use srpo_train::stages::policy::Objective;
 
+/// How long a client waits for one answer before it calls the server hung. Only a hang
+/// should trip it: a sampler's answer (tens of ms) on a machine busy with training, behind a
+/// niced server, took more than 10 s once and cost the whole invocation.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
+
 /// Train SRPO and its baselines on one dataset and compare their returns through the server.
 ///
 /// Steps, each kept under --out and skipped when already there: the behaviour model and the
@@ -285,7 +290,7 @@ impl Ctx<'_> {
         let opts = ClientOptions {
             wait: WaitMode::Block,
             connect_timeout: Duration::from_secs(30),
-            timeout: Duration::from_secs(10),
+            timeout: ANSWER_TIMEOUT,
             domain: Some(self.domain.clone()),
             iox_root: Some(root.clone()),
             ..ClientOptions::default()
@@ -335,7 +340,7 @@ impl Ctx<'_> {
                 "--wait",
                 "block",
                 "--timeout",
-                "10",
+                &ANSWER_TIMEOUT.as_secs().to_string(),
                 "--domain",
                 &self.domain,
             ])
