@@ -2,8 +2,11 @@
 //! started and stopped, latency histograms, and Pendulum episodes through a server.
 #![forbid(unsafe_code)]
 
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, anyhow, bail};
@@ -27,29 +30,119 @@ pub fn sibling_bin(given: Option<&Path>, name: &str, package: &str, flag: &str) 
     Ok(path)
 }
 
+/// The children alive now, so that a signal to this process reaches them too.
+static CHILDREN: Mutex<Vec<u32>> = Mutex::new(Vec::new());
+
+/// Set once a signal has started [`stop_children_on_signal`]'s handler.
+static STOPPING: AtomicBool = AtomicBool::new(false);
+
+/// How long a stopping binary waits for its children's own clean exits (a trainer's snapshot).
+const CHILDREN_GRACE: Duration = Duration::from_secs(30);
+
+fn children() -> std::sync::MutexGuard<'static, Vec<u32>> {
+    // a panic while holding the lock leaves a plain list of pids, still valid
+    CHILDREN
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Starts `cmd` in its own process group, registered for [`stop_children_on_signal`]. The
+/// group keeps a terminal's Ctrl-C from reaching the child besides the one signal we forward.
+fn launch(cmd: &mut Command) -> std::io::Result<Child> {
+    let child = cmd.process_group(0).spawn()?;
+    children().push(child.id());
+    Ok(child)
+}
+
+fn forget(pid: u32) {
+    children().retain(|&p| p != pid);
+}
+
 /// Spawns a child server: no stdin or stdout, its log on our stderr.
 pub fn spawn(mut cmd: Command) -> Result<Child> {
-    Ok(cmd
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()?)
+    Ok(launch(
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit()),
+    )?)
+}
+
+/// Runs `cmd` to its end like [`Command::output`] (stdout captured, stderr ours, no stdin),
+/// registered for [`stop_children_on_signal`] meanwhile.
+pub fn output(mut cmd: Command) -> std::io::Result<Output> {
+    let child = launch(
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit()),
+    )?;
+    let pid = child.id();
+    let out = child.wait_with_output();
+    forget(pid);
+    out
 }
 
 /// SIGTERM, up to 3 s for a clean exit, then SIGKILL; always reaped.
 pub fn stop(mut child: Child) {
-    let _ = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status();
+    signal_term(child.id());
     let deadline = Instant::now() + Duration::from_secs(3);
     while Instant::now() < deadline {
         if let Ok(Some(_)) = child.try_wait() {
+            forget(child.id());
             return;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
     let _ = child.kill();
     let _ = child.wait();
+    forget(child.id());
+}
+
+/// SIGTERM through kill(1) (no `unsafe` libc call); a process already gone is not an error.
+fn signal_term(pid: u32) {
+    let _ = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .stderr(Stdio::null())
+        .status();
+}
+
+/// Whether `pid` still runs: it exists and is not a zombie waiting to be reaped.
+fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        // the state follows the command name, which is in parentheses and may hold spaces
+        stat.rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|state| state != "Z" && state != "X")
+    })
+}
+
+/// On SIGINT, SIGTERM or SIGHUP: SIGTERM to every child started through this module, up to
+/// [`CHILDREN_GRACE`] for them to finish (a trainer writes its snapshot), then exit 130. Without
+/// it a signalled benchmark would leave its servers and trainers running.
+pub fn stop_children_on_signal(me: &'static str) -> Result<()> {
+    ctrlc::set_handler(move || {
+        STOPPING.store(true, Ordering::SeqCst);
+        let pids = children().clone();
+        eprintln!(
+            "\n{me}: stopping; {} child process(es) first (run the same command again to continue)",
+            pids.len()
+        );
+        pids.iter().copied().for_each(signal_term);
+        let deadline = Instant::now() + CHILDREN_GRACE;
+        while pids.iter().any(|&p| running(p)) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::process::exit(130);
+    })
+    .map_err(|e| anyhow!("installing the signal handler: {e}"))
+}
+
+/// Blocks for good once a signal is stopping this process: the handler of
+/// [`stop_children_on_signal`] ends it (exit 130) when the children are gone, so an error that
+/// their exit caused is not reported as a failure of its own.
+pub fn wait_if_stopping() {
+    while STOPPING.load(Ordering::SeqCst) {
+        std::thread::park();
+    }
 }
 
 /// A latency histogram in nanoseconds, 1 ns to 60 s at 3 significant digits.

@@ -1,6 +1,8 @@
 use std::process::Command;
+use std::time::{Duration, Instant};
 
-use srpo_tests::procs::{c_example, cargo_bin};
+use srpo_tests::HANG;
+use srpo_tests::procs::{Proc, c_example, cargo_bin};
 
 #[test]
 fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
@@ -205,4 +207,98 @@ fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redo
     );
     let again = std::fs::read_to_string(out.path().join("report.json")).unwrap_or_default();
     assert_eq!(again, text, "the same figures");
+}
+
+/// The pids of `pid`'s children whose command name is `comm`.
+fn children_named(pid: u32, comm: &str) -> Vec<u32> {
+    let list =
+        std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")).unwrap_or_default();
+    list.split_whitespace()
+        .filter_map(|c| c.parse().ok())
+        .filter(|c| {
+            std::fs::read_to_string(format!("/proc/{c}/comm")).is_ok_and(|n| n.trim() == comm)
+        })
+        .collect()
+}
+
+/// Whether `pid` has a handler installed for SIGTERM (bit 15 − 1 of SigCgt in /proc's status).
+fn catches_sigterm(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/status")).is_ok_and(|s| {
+        s.lines()
+            .find_map(|l| l.strip_prefix("SigCgt:"))
+            .and_then(|mask| u64::from_str_radix(mask.trim(), 16).ok())
+            .is_some_and(|mask| mask & (1 << 14) != 0)
+    })
+}
+
+/// Whether `pid` exists and is not a zombie.
+fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        stat.rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|state| state != "Z" && state != "X")
+    })
+}
+
+/// SIGTERM to srpo-quality stops the trainer it started too, which writes its snapshot, and
+/// exits 130: nothing keeps running, and the same command continues from the snapshot.
+#[test]
+fn srpo_quality_stops_its_trainer_on_sigterm_and_keeps_the_snapshot() {
+    let out = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let log = out.path().join("quality.log");
+    let mut cmd = Command::new(cargo_bin("srpo-benches", "srpo-quality"));
+    cmd.args(["--builtin", "pendulum-medium", "--preset", "tiny"])
+        .args(["--seeds", "1", "--objectives", "srpo", "--samplers", ""])
+        .arg("--train-bin")
+        .arg(cargo_bin("srpo-train", "srpo-train"))
+        .args(["--no-progress", "--out"])
+        .arg(out.path().join("q"))
+        // a behaviour stage that would run for hours: only the signal ends it
+        .args(["--", "--behavior-steps", "100000000"]);
+    let mut quality = Proc::spawn("srpo-quality", cmd, &log);
+    let pid = quality.child.id();
+    let deadline = Instant::now() + HANG;
+    // signalled before its handler is installed, a trainer would die without its snapshot
+    let trainer = loop {
+        if let Some(&t) = children_named(pid, "srpo-train")
+            .iter()
+            .find(|&&t| catches_sigterm(t))
+        {
+            break t;
+        }
+        assert!(
+            quality.child.try_wait().ok().flatten().is_none(),
+            "srpo-quality ended early:\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        assert!(Instant::now() < deadline, "srpo-train never started");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    quality.signal("-TERM");
+    let status = loop {
+        if let Some(s) = quality.child.try_wait().unwrap_or_else(|e| panic!("{e}")) {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "srpo-quality did not stop");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(
+        stderr.contains("srpo-quality: stopping") && stderr.contains("interrupted"),
+        "{stderr}"
+    );
+    // the orphaned zombie is reaped by init a moment later; a live trainer would stay
+    while running(trainer) {
+        assert!(Instant::now() < deadline, "srpo-train {trainer} still runs");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let snapshot = out
+        .path()
+        .join("q/shared/stages/behavior.resume.safetensors");
+    assert!(
+        snapshot.exists(),
+        "no snapshot at {}:\n{stderr}",
+        snapshot.display()
+    );
 }

@@ -52,7 +52,7 @@ enum Builtin {
 /// in DIR (whoever wrote it; under DIR/.srpo-versions.lock, which srpo-model import takes too,
 /// so the two never pick the same number); stages/{behavior,critic}.safetensors (finished stages, reused by later runs
 /// on the same data with the same stage settings: a β sweep trains only the policy);
-/// stages/*.resume.safetensors (snapshots, also written on Ctrl-C; continue with --resume);
+/// stages/*.resume.safetensors (snapshots, also written on Ctrl-C, SIGTERM or SIGHUP; continue with --resume);
 /// stages/*.lock (held while a run trains that stage: two runs never train the same stage of
 /// one DIR); train/*.csv and train/*.png (losses).
 #[derive(Debug, Parser)]
@@ -348,9 +348,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if stop.swap(true, Ordering::SeqCst) {
                 std::process::exit(130);
             }
-            eprintln!("\nsrpo-train: stopping after this step (snapshot is written; Ctrl-C again to quit now)");
+            eprintln!("\nsrpo-train: stopping after this step (snapshot is written; a second Ctrl-C or SIGTERM quits now)");
         })
-        .context("installing the Ctrl-C handler")?;
+        .context("installing the Ctrl-C/SIGTERM handler")?;
     }
     let opts = RunOptions {
         out: cli.out.clone(),

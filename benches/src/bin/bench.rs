@@ -24,7 +24,10 @@ use clap::{Parser, Subcommand};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
-use srpo_benches::{StepTimes, new_hist, pendulum_episodes, sibling_bin, spawn, stop};
+use srpo_benches::{
+    StepTimes, new_hist, pendulum_episodes, sibling_bin, spawn, stop, stop_children_on_signal,
+    wait_if_stopping,
+};
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
 use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
@@ -201,7 +204,14 @@ fn main() -> Result<()> {
                 other => bail!("unknown server kind {other}"),
             }
         }
-        None => orchestrate(&cli),
+        None => {
+            stop_children_on_signal("srpo-bench")?;
+            let done = orchestrate(&cli);
+            if done.is_err() {
+                wait_if_stopping();
+            }
+            done
+        }
     }
 }
 

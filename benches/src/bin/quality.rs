@@ -8,13 +8,16 @@
 
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Parser;
 use serde_json::{Value, json};
-use srpo_benches::{StepTimes, pendulum_episodes, sibling_bin, spawn, stop};
+use srpo_benches::{
+    StepTimes, output, pendulum_episodes, sibling_bin, spawn, stop, stop_children_on_signal,
+    wait_if_stopping,
+};
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::ModelFile;
 use srpo_plots::{Bar, Scale, bar_chart};
@@ -157,9 +160,15 @@ struct Ctx<'a> {
 }
 
 fn main() -> std::process::ExitCode {
-    match run(&Cli::parse()) {
+    let cli = Cli::parse();
+    if let Err(e) = stop_children_on_signal("srpo-quality") {
+        eprintln!("srpo-quality: {e:#}");
+        return std::process::ExitCode::FAILURE;
+    }
+    match run(&cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
+            wait_if_stopping();
             eprintln!("srpo-quality: {e:#}");
             std::process::ExitCode::FAILURE
         }
@@ -228,11 +237,7 @@ impl Ctx<'_> {
         if c.no_progress {
             cmd.arg("--no-progress");
         }
-        let o = cmd
-            .stdin(Stdio::null())
-            .stderr(Stdio::inherit())
-            .output()
-            .with_context(|| format!("running {}", self.train_bin.display()))?;
+        let o = output(cmd).with_context(|| format!("running {}", self.train_bin.display()))?;
         if !o.status.success() {
             bail!("{what}: srpo-train failed ({})", o.status);
         }
@@ -328,8 +333,8 @@ impl Ctx<'_> {
     }
 
     fn gym_episodes(&self, service: &str) -> Result<Eval> {
-        let o = Command::new(&self.cli.eval_bin)
-            .args(["--service", service, "--env", &self.env, "--json"])
+        let mut cmd = Command::new(&self.cli.eval_bin);
+        cmd.args(["--service", service, "--env", &self.env, "--json"])
             .args([
                 "--episodes",
                 &self.cli.episodes.to_string(),
@@ -345,16 +350,13 @@ impl Ctx<'_> {
                 &self.domain,
             ])
             .arg("--iox-root")
-            .arg(self.iox_root.path())
-            .stdin(Stdio::null())
-            .stderr(Stdio::inherit())
-            .output()
-            .with_context(|| {
-                format!(
-                    "running {} (pip install ./client/python \"gymnasium[mujoco]\", or --eval-bin)",
-                    self.cli.eval_bin.display()
-                )
-            })?;
+            .arg(self.iox_root.path());
+        let o = output(cmd).with_context(|| {
+            format!(
+                "running {} (pip install ./client/python \"gymnasium[mujoco]\", or --eval-bin)",
+                self.cli.eval_bin.display()
+            )
+        })?;
         if !o.status.success() {
             bail!("{} failed ({})", self.cli.eval_bin.display(), o.status);
         }
