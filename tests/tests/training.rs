@@ -199,13 +199,17 @@ fn a_pendulum_policy_beats_its_behaviour_data() {
     // upstream's locomotion settings: at `tiny`'s 3k behaviour steps the α/σ weighting of
     // the defaults leans on a behaviour model that does not know the data yet (−580 against
     // the data's −572 in one run); at the anchor's budget the defaults reach −179
-    // (docs/QUALITY.md)
+    // (docs/QUALITY.md). tiny's 2k policy steps leave the policy short of the energy-pumping
+    // mode: over six behaviour seeds only two beat the data (−384 to −1048); 10k policy steps
+    // bring five of six to −260…−443 and seed 0 to −260 (docs/BENCHMARKS.md)
     let report = train(
         &[
             "--dataset",
             data.to_str().expect("utf-8"),
             "--preset",
             "tiny",
+            "--policy-steps",
+            "10000",
             "--reward-scale",
             "locomotion",
             "--guidance-norm",
