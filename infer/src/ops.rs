@@ -34,12 +34,16 @@ pub fn layer_norm_into(gamma: &[f32], beta: &[f32], eps: f32, x: &Mat, y: &mut M
         x.shape() == y.shape() && gamma.len() == x.nrows() && beta.len() == x.nrows(),
         "layer norm shapes"
     );
-    let n = x.nrows() as f32;
     for (xc, mut yc) in x.column_iter().zip(y.column_iter_mut()) {
-        let (mean, is) = moments(xc.as_slice(), n, eps);
-        for (((y, x), g), b) in yc.iter_mut().zip(xc.iter()).zip(gamma).zip(beta) {
-            *y = (*x - mean) * is * g + b;
-        }
+        layer_norm_sample(gamma, beta, eps, xc.as_slice(), yc.as_mut_slice());
+    }
+}
+
+/// One sample of [`layer_norm_into`]: `y = (x − mean) / √(var + eps) · γ + β`.
+pub fn layer_norm_sample(gamma: &[f32], beta: &[f32], eps: f32, x: &[f32], y: &mut [f32]) {
+    let (mean, is) = moments(x, x.len() as f32, eps);
+    for (((y, x), g), b) in y.iter_mut().zip(x).zip(gamma).zip(beta) {
+        *y = (*x - mean) * is * g + b;
     }
 }
 

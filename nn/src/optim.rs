@@ -1,7 +1,14 @@
 //! Adam / AdamW exactly as PyTorch computes them, and the cosine learning-rate schedule.
 
+use rayon::prelude::*;
+
 use crate::layers::Param;
 use crate::tensor::Mat;
+
+/// Parameter tensors below this many elements are updated on the calling thread.
+const PARALLEL_ELEMENTS: usize = 1 << 16;
+/// Elements per rayon task in a large tensor's update.
+const CHUNK: usize = 1 << 14;
 
 /// Adam (weight_decay 0) or AdamW (decoupled weight decay), PyTorch's update rule:
 /// `p ← p(1 − lr·wd)`, `m ← β1 m + (1−β1) g`, `v ← β2 v + (1−β2) g²`,
@@ -55,14 +62,8 @@ impl Adam {
         let step_size = lr / bc1;
         let decay = 1.0 - lr * self.weight_decay;
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        for ((p, m), v) in params.into_iter().zip(&mut self.m).zip(&mut self.v) {
-            let (pv, g) = (p.value.as_mut_slice(), p.grad.as_mut_slice());
-            for (((x, g), m), v) in pv
-                .iter_mut()
-                .zip(g.iter_mut())
-                .zip(m.as_mut_slice())
-                .zip(v.as_mut_slice())
-            {
+        let update = |x: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32]| {
+            for (((x, g), m), v) in x.iter_mut().zip(g).zip(m).zip(v) {
                 if decay != 1.0 {
                     *x *= decay;
                 }
@@ -70,6 +71,20 @@ impl Adam {
                 *v = b2 * *v + (1.0 - b2) * *g * *g;
                 *x -= step_size * *m / (v.sqrt() / bc2_sqrt + eps);
                 *g = 0.0;
+            }
+        };
+        for ((p, m), v) in params.into_iter().zip(&mut self.m).zip(&mut self.v) {
+            let (x, g) = (p.value.as_mut_slice(), p.grad.as_mut_slice());
+            let (m, v) = (m.as_mut_slice(), v.as_mut_slice());
+            // each element's update is independent: large tensors split over the rayon pool
+            if x.len() < PARALLEL_ELEMENTS {
+                update(x, g, m, v);
+            } else {
+                x.par_chunks_mut(CHUNK)
+                    .zip(g.par_chunks_mut(CHUNK))
+                    .zip(m.par_chunks_mut(CHUNK))
+                    .zip(v.par_chunks_mut(CHUNK))
+                    .for_each(|(((x, g), m), v)| update(x, g, m, v));
             }
         }
     }
@@ -104,6 +119,28 @@ impl Cosine {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A tensor large enough to be split over the pool gets, element for element, the update
+    /// a one-element tensor gets on the calling thread (every chunk, the tail included).
+    #[test]
+    fn a_large_tensor_split_over_the_pool_updates_every_element_alike() {
+        let n = PARALLEL_ELEMENTS * 2 + 3;
+        let mut big = Param::new(Mat::from_element(n, 1, 0.5));
+        let mut one = Param::new(Mat::from_element(1, 1, 0.5));
+        let mut opt_big = Adam::new(&[&big], 0.01);
+        let mut opt_one = Adam::new(&[&one], 0.01);
+        for k in 0..3 {
+            big.grad.fill(0.1 * k as f32 - 0.07);
+            one.grad.fill(0.1 * k as f32 - 0.07);
+            opt_big.step(vec![&mut big], 1e-2);
+            opt_one.step(vec![&mut one], 1e-2);
+        }
+        let want = one.value[0];
+        assert_ne!(want, 0.5);
+        assert!(big.value.iter().all(|v| *v == want));
+        assert!(big.grad.iter().all(|g| *g == 0.0));
+        assert!(opt_big.v[0].iter().all(|v| *v == opt_one.v[0][0]));
+    }
 
     /// Adam on one scalar with a constant gradient g has the closed form m̂ = g, v̂ = g², so
     /// every step moves by exactly lr·g/(|g| + eps).

@@ -6,6 +6,7 @@
 //! `[out, in]`, PyTorch's shape, so `y = W x + b` is a plain product.
 
 use nalgebra::DVector;
+use rayon::prelude::*;
 
 /// A dense f32 matrix, column-major (`srpo-infer`'s, shared with the frozen nets).
 pub use srpo_infer::Mat;
@@ -44,13 +45,53 @@ fn operand(x: &Mat, op: Op) -> srpo_compute::gemm::Operand<'_> {
     }
 }
 
-/// `acc[r] += sum over columns of dy[r, :]` (the bias gradient).
+/// Samples per block when a per-sample pass (LayerNorm, dropout, bias sums) is split over the
+/// rayon pool. Fixed, so every block's partial sums, and so every result, are the same on any
+/// number of threads.
+pub const BLOCK_COLS: usize = 64;
+
+/// Elements below which a per-sample pass is not worth handing to a second thread.
+const PARALLEL_ELEMENTS: usize = 1 << 16;
+
+/// The fewest blocks one rayon task takes for a matrix of `rows` rows: a small pass stays on
+/// the calling thread (same blocks, same results).
+pub fn min_blocks(rows: usize) -> usize {
+    (PARALLEL_ELEMENTS / (rows * BLOCK_COLS).max(1)).max(1)
+}
+
+/// The matrix's blocks of [`BLOCK_COLS`] columns (the last may be narrower), to read in
+/// parallel. A matrix without rows has no blocks.
+pub fn col_blocks(m: &Mat) -> rayon::slice::Chunks<'_, f32> {
+    let len = m.nrows() * BLOCK_COLS;
+    m.as_slice().par_chunks(len.max(1))
+}
+
+/// The matrix's blocks of [`BLOCK_COLS`] columns, to write in parallel.
+pub fn col_blocks_mut(m: &mut Mat) -> rayon::slice::ChunksMut<'_, f32> {
+    let len = m.nrows() * BLOCK_COLS;
+    m.as_mut_slice().par_chunks_mut(len.max(1))
+}
+
+/// `acc[r] += sum over columns of dy[r, :]` (the bias gradient): a partial sum per block of
+/// samples, split over the pool for large batches, added in block order.
 pub fn add_row_sums(acc: &mut Mat, dy: &Mat) {
+    let rows = dy.nrows();
+    if rows == 0 {
+        return;
+    }
+    let partials: Vec<Vec<f32>> = col_blocks(dy)
+        .with_min_len(min_blocks(rows))
+        .map(|block| {
+            let mut sums = vec![0.0f32; rows];
+            for col in block.chunks_exact(rows) {
+                sums.iter_mut().zip(col).for_each(|(s, v)| *s += v);
+            }
+            sums
+        })
+        .collect();
     let acc = acc.as_mut_slice();
-    for col in dy.column_iter() {
-        for (a, v) in acc.iter_mut().zip(col.iter()) {
-            *a += v;
-        }
+    for sums in partials {
+        acc.iter_mut().zip(&sums).for_each(|(a, s)| *a += s);
     }
 }
 

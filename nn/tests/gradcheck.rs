@@ -91,7 +91,7 @@ fn activation_backwards_match_finite_differences() {
         Activation::Mish,
         Activation::Identity,
     ] {
-        let dx = activation_backward(act, &x, &c);
+        let dx = activation_backward(act, &x, c.clone());
         check_input(
             &x,
             &dx,
@@ -102,7 +102,7 @@ fn activation_backwards_match_finite_differences() {
     // Mish far in the softplus threshold region and deep negative
     let big = Mat::from_column_slice(3, 1, &[25.0, -15.0, 19.5]);
     let cb = Mat::from_element(3, 1, 1.0);
-    let dx = activation_backward(Activation::Mish, &big, &cb);
+    let dx = activation_backward(Activation::Mish, &big, cb.clone());
     check_input(
         &big,
         &dx,
@@ -138,7 +138,7 @@ fn dropout_backward_uses_the_forward_mask() {
         "about a quarter dropped: {dropped}"
     );
     let c = randn(20, 30, &mut rng);
-    let dx = Dropout::backward(&mask, &c);
+    let dx = Dropout::backward(&mask, c.clone());
     check_input(&x, &dx, |x| dot(&x.component_mul(&mask), &c), "dropout dx");
     assert!((y - x.component_mul(&mask)).abs().max() == 0.0);
 }

@@ -9,7 +9,7 @@ use srpo_compute::elementwise::{apply as apply_kernel, scale_by_derivative as de
 use srpo_infer::ops::elementwise;
 use srpo_model_format::Activation;
 
-use crate::tensor::Mat;
+use crate::tensor::{Mat, col_blocks_mut, min_blocks};
 
 /// Below this many elements a map runs on the calling thread.
 const PARALLEL_ELEMENTS: usize = 1 << 18;
@@ -32,9 +32,9 @@ pub fn activation_in_place(act: Activation, x: &mut Mat) {
     }
 }
 
-/// `dx = dy ⊙ act'(x)` for the pre-activation `x` of the forward pass.
-pub fn activation_backward(act: Activation, x: &Mat, dy: &Mat) -> Mat {
-    let mut dx = dy.clone();
+/// `dx = dy ⊙ act'(x)` for the pre-activation `x` of the forward pass, in `dy`'s buffer.
+pub fn activation_backward(act: Activation, x: &Mat, dy: Mat) -> Mat {
+    let mut dx = dy;
     if act != Activation::Identity {
         let xs = x.as_slice();
         let d = dx.as_mut_slice();
@@ -47,6 +47,30 @@ pub fn activation_backward(act: Activation, x: &Mat, dy: &Mat) -> Mat {
         }
     }
     dx
+}
+
+/// `z += bias` for every column, then `y = act(z)`: a Linear layer's bias and activation in one
+/// pass over blocks of samples (split over the rayon pool for large batches) instead of a bias
+/// broadcast, a copy and a map.
+pub fn bias_activation(act: Activation, bias: &[f32], z: &mut Mat, y: &mut Mat) {
+    let rows = z.nrows();
+    assert!(
+        bias.len() == rows && y.shape() == z.shape(),
+        "bias_activation: shapes"
+    );
+    if rows == 0 {
+        return;
+    }
+    col_blocks_mut(z)
+        .zip(col_blocks_mut(y))
+        .with_min_len(min_blocks(rows))
+        .for_each(|(zb, yb)| {
+            for zc in zb.chunks_exact_mut(rows) {
+                zc.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+            }
+            yb.copy_from_slice(zb);
+            apply(act, yb);
+        });
 }
 
 /// `act` over a buffer.
@@ -67,7 +91,7 @@ mod tests {
     fn derivatives_match_finite_differences() {
         for act in [Activation::Relu, Activation::Tanh, Activation::Mish] {
             let x = Mat::from_fn(1, 64, |_, j| j as f32 * 0.17 - 5.3);
-            let g = activation_backward(act, &x, &Mat::from_element(1, 64, 1.0));
+            let g = activation_backward(act, &x, Mat::from_element(1, 64, 1.0));
             for j in 0..64 {
                 let (h, v) = (1e-3, x[(0, j)]);
                 let num = (act.apply(v + h) - act.apply(v - h)) / (2.0 * h);

@@ -1,8 +1,10 @@
 //! Inverted dropout: in training each element is zeroed with probability p and the survivors
 //! are scaled by 1/(1 − p); in evaluation it is the identity.
 
+use rayon::prelude::*;
+
 use crate::rng::Rng;
-use crate::tensor::Mat;
+use crate::tensor::{Mat, col_blocks, col_blocks_mut, min_blocks};
 
 /// Dropout with drop probability `p`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -13,16 +15,35 @@ pub struct Dropout {
 
 impl Dropout {
     /// Draws a mask (0 or 1/(1 − p) per element) and applies it; returns output and mask.
+    /// Each block of samples draws from its own stream, seeded by one draw from `rng`, so the
+    /// mask is the same whether the blocks run on one thread or several.
     pub fn forward_train(&self, x: &Mat, rng: &mut Rng) -> (Mat, Mat) {
-        let keep = 1.0 / (1.0 - self.p);
-        let mask = Mat::from_fn(x.nrows(), x.ncols(), |_, _| {
-            if rng.uniform() < self.p { 0.0 } else { keep }
-        });
-        (x.component_mul(&mask), mask)
+        let (rows, cols) = x.shape();
+        let (p, keep) = (self.p, 1.0 / (1.0 - self.p));
+        let seed = rng.next_u64();
+        let mut mask = Mat::zeros(rows, cols);
+        let mut y = Mat::zeros(rows, cols);
+        col_blocks(x)
+            .zip(col_blocks_mut(&mut mask))
+            .zip(col_blocks_mut(&mut y))
+            .enumerate()
+            .with_min_len(min_blocks(rows))
+            .for_each(|(i, ((xb, mb), yb))| {
+                let mut r = Rng::new(seed.wrapping_add(i as u64));
+                for ((m, y), x) in mb.iter_mut().zip(yb).zip(xb) {
+                    *m = if r.uniform() < p { 0.0 } else { keep };
+                    *y = x * *m;
+                }
+            });
+        (y, mask)
     }
 
-    /// `dx = dy ⊙ mask`.
-    pub fn backward(mask: &Mat, dy: &Mat) -> Mat {
-        dy.component_mul(mask)
+    /// `dx = dy ⊙ mask`, in `dy`'s buffer.
+    pub fn backward(mask: &Mat, mut dy: Mat) -> Mat {
+        col_blocks_mut(&mut dy)
+            .zip(col_blocks(mask))
+            .with_min_len(min_blocks(mask.nrows()))
+            .for_each(|(d, m)| d.iter_mut().zip(m).for_each(|(d, m)| *d *= m));
+        dy
     }
 }

@@ -1,10 +1,12 @@
 //! `nn.LayerNorm` over the feature axis (each sample normalised on its own).
 
-use srpo_infer::ops::{LAYER_NORM_EPS, layer_norm_into, moments};
+use srpo_infer::ops::{LAYER_NORM_EPS, layer_norm_sample, moments};
 use srpo_infer::weights::LayerNormWeights;
 
+use rayon::prelude::*;
+
 use super::Param;
-use crate::tensor::Mat;
+use crate::tensor::{BLOCK_COLS, Mat, col_blocks, col_blocks_mut, min_blocks};
 
 /// LayerNorm with affine weight and bias, PyTorch's eps 1e-5 by default.
 #[derive(Debug, Clone, PartialEq)]
@@ -36,25 +38,39 @@ impl LayerNorm {
         }
     }
 
-    /// Normalises every column of `x` (biased variance, as PyTorch).
+    /// Normalises every column of `x` (biased variance, as PyTorch); blocks of samples split
+    /// over the rayon pool for large batches.
     pub fn forward(&self, x: &Mat) -> (Mat, LayerNormCache) {
-        let n = x.nrows() as f32;
-        let mut xhat = x.clone();
-        let mut inv_std = Vec::with_capacity(x.ncols());
-        for mut col in xhat.column_iter_mut() {
-            let (mean, is) = moments(col.as_slice(), n, self.eps);
-            for v in col.iter_mut() {
-                *v = (*v - mean) * is;
-            }
-            inv_std.push(is);
-        }
-        let g = self.weight.value.as_slice();
-        let b = self.bias.value.as_slice();
-        let mut y = xhat.clone();
-        for mut col in y.column_iter_mut() {
-            for ((v, g), b) in col.iter_mut().zip(g).zip(b) {
-                *v = *v * g + b;
-            }
+        let (rows, cols) = x.shape();
+        let n = rows as f32;
+        let mut xhat = Mat::zeros(rows, cols);
+        let mut y = Mat::zeros(rows, cols);
+        let mut inv_std = vec![0.0f32; cols];
+        if rows > 0 {
+            let (g, b, eps) = (
+                self.weight.value.as_slice(),
+                self.bias.value.as_slice(),
+                self.eps,
+            );
+            col_blocks(x)
+                .zip(col_blocks_mut(&mut xhat))
+                .zip(col_blocks_mut(&mut y))
+                .zip(inv_std.par_chunks_mut(BLOCK_COLS))
+                .with_min_len(min_blocks(rows))
+                .for_each(|(((xb, hb), yb), isb)| {
+                    let cols = xb
+                        .chunks_exact(rows)
+                        .zip(hb.chunks_exact_mut(rows))
+                        .zip(yb.chunks_exact_mut(rows));
+                    for (((xc, hc), yc), is) in cols.zip(isb) {
+                        let (mean, s) = moments(xc, n, eps);
+                        *is = s;
+                        for ((((h, y), x), g), b) in hc.iter_mut().zip(yc).zip(xc).zip(g).zip(b) {
+                            *h = (*x - mean) * s;
+                            *y = *h * g + b;
+                        }
+                    }
+                });
         }
         (y, LayerNormCache { xhat, inv_std })
     }
@@ -62,13 +78,20 @@ impl LayerNorm {
     /// Normalises every column of `x` into `y` (same shape), keeping nothing for a backward
     /// pass; equal to [`LayerNorm::forward`]'s output.
     pub fn forward_into(&self, x: &Mat, y: &mut Mat) {
-        layer_norm_into(
-            self.weight.value.as_slice(),
-            self.bias.value.as_slice(),
-            self.eps,
-            x,
-            y,
-        );
+        let rows = x.nrows();
+        assert_eq!(x.shape(), y.shape(), "layer norm shapes");
+        if rows == 0 {
+            return;
+        }
+        let (g, b) = (self.weight.value.as_slice(), self.bias.value.as_slice());
+        col_blocks(x)
+            .zip(col_blocks_mut(y))
+            .with_min_len(min_blocks(rows))
+            .for_each(|(xb, yb)| {
+                for (xc, yc) in xb.chunks_exact(rows).zip(yb.chunks_exact_mut(rows)) {
+                    layer_norm_sample(g, b, self.eps, xc, yc);
+                }
+            });
     }
 
     /// The affine parameters as plain weights.
@@ -87,30 +110,51 @@ impl LayerNorm {
         ln
     }
 
-    /// Accumulates dγ, dβ and returns dx.
+    /// Accumulates dγ, dβ and returns dx; blocks of samples split over the rayon pool for
+    /// large batches, their partial dγ, dβ added in block order.
     pub fn backward(&mut self, cache: &LayerNormCache, dy: &Mat) -> Mat {
-        let n = dy.nrows() as f32;
-        let g = self.weight.value.as_slice().to_vec();
-        let dgamma = self.weight.grad.as_mut_slice();
-        let dbeta = self.bias.grad.as_mut_slice();
-        let mut dx = Mat::zeros(dy.nrows(), dy.ncols());
-        for j in 0..dy.ncols() {
-            let dyc = dy.column(j);
-            let xh = cache.xhat.column(j);
-            let (mut sum_d, mut sum_dx) = (0.0f32, 0.0f32);
-            for i in 0..dy.nrows() {
-                dgamma[i] += dyc[i] * xh[i];
-                dbeta[i] += dyc[i];
-                let d = dyc[i] * g[i];
-                sum_d += d;
-                sum_dx += d * xh[i];
-            }
-            let (mean_d, mean_dx) = (sum_d / n, sum_dx / n);
-            let is = cache.inv_std[j];
-            let mut out = dx.column_mut(j);
-            for i in 0..dy.nrows() {
-                out[i] = is * (dyc[i] * g[i] - mean_d - xh[i] * mean_dx);
-            }
+        let (rows, cols) = dy.shape();
+        let n = rows as f32;
+        let mut dx = Mat::zeros(rows, cols);
+        if rows == 0 {
+            return dx;
+        }
+        let g = self.weight.value.as_slice();
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = col_blocks(dy)
+            .zip(col_blocks(&cache.xhat))
+            .zip(cache.inv_std.par_chunks(BLOCK_COLS))
+            .zip(col_blocks_mut(&mut dx))
+            .with_min_len(min_blocks(rows))
+            .map(|(((dyb, xhb), isb), dxb)| {
+                let (mut dgamma, mut dbeta) = (vec![0.0f32; rows], vec![0.0f32; rows]);
+                let cols = dyb
+                    .chunks_exact(rows)
+                    .zip(xhb.chunks_exact(rows))
+                    .zip(dxb.chunks_exact_mut(rows));
+                for (((dyc, xh), out), &is) in cols.zip(isb) {
+                    let (mut sum_d, mut sum_dx) = (0.0f32, 0.0f32);
+                    for i in 0..rows {
+                        dgamma[i] += dyc[i] * xh[i];
+                        dbeta[i] += dyc[i];
+                        let d = dyc[i] * g[i];
+                        sum_d += d;
+                        sum_dx += d * xh[i];
+                    }
+                    let (mean_d, mean_dx) = (sum_d / n, sum_dx / n);
+                    for i in 0..rows {
+                        out[i] = is * (dyc[i] * g[i] - mean_d - xh[i] * mean_dx);
+                    }
+                }
+                (dgamma, dbeta)
+            })
+            .collect();
+        let (dgamma, dbeta) = (
+            self.weight.grad.as_mut_slice(),
+            self.bias.grad.as_mut_slice(),
+        );
+        for (pg, pb) in partials {
+            dgamma.iter_mut().zip(&pg).for_each(|(a, v)| *a += v);
+            dbeta.iter_mut().zip(&pb).for_each(|(a, v)| *a += v);
         }
         dx
     }

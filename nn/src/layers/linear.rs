@@ -1,6 +1,8 @@
 //! `nn.Linear`: `y = W x + b`.
 
-use super::Param;
+use srpo_model_format::Activation;
+
+use super::{Param, bias_activation};
 use crate::rng::Rng;
 use crate::tensor::{Mat, Op, add_row_sums, from_row_major, gemm, to_row_major};
 
@@ -84,6 +86,21 @@ impl Linear {
             col.as_mut_slice().copy_from_slice(b);
         }
         gemm(1.0, &self.w.value, Op::N, x, Op::N, 1.0, y);
+    }
+
+    /// `(z, act(z))` with `z = W x + b`: what a hidden layer's backward pass needs and what
+    /// the next layer reads; the bias and the activation in one pass after the product.
+    pub fn forward_act(&self, x: &Mat, act: Activation) -> (Mat, Mat) {
+        let mut z = Mat::zeros(self.out_dim(), x.ncols());
+        let mut y = Mat::zeros(self.out_dim(), x.ncols());
+        self.forward_act_into(x, act, &mut z, &mut y);
+        (z, y)
+    }
+
+    /// [`Linear::forward_act`] into preallocated `[out, batch]` matrices.
+    pub fn forward_act_into(&self, x: &Mat, act: Activation, z: &mut Mat, y: &mut Mat) {
+        gemm(1.0, &self.w.value, Op::N, x, Op::N, 0.0, z);
+        bias_activation(act, self.b.value.as_slice(), z, y);
     }
 
     /// `y += W x + b` (a residual connection without a temporary).

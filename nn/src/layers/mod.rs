@@ -12,7 +12,9 @@ mod fourier;
 mod layer_norm;
 mod linear;
 
-pub use activation::{activation_backward, activation_forward, activation_in_place};
+pub use activation::{
+    activation_backward, activation_forward, activation_in_place, bias_activation,
+};
 pub use dropout::Dropout;
 pub use fourier::GaussianFourier;
 pub use layer_norm::{LayerNorm, LayerNormCache};

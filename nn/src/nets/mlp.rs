@@ -8,7 +8,7 @@ use srpo_infer::weights::MlpWeights;
 use srpo_model_format::{Activation, PolicyWeights, Tensor};
 
 use super::LoadError;
-use crate::layers::{Linear, Param, activation_backward, activation_forward};
+use crate::layers::{Linear, Param, activation_backward};
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -64,7 +64,7 @@ impl Mlp {
     pub fn forward(&self, x: &Mat) -> Mat {
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            h = activation_forward(self.act(i), &l.forward(&h));
+            h = l.forward_act(&h, self.act(i)).1;
         }
         h
     }
@@ -75,9 +75,9 @@ impl Mlp {
         let mut pre = Vec::with_capacity(self.layers.len());
         let mut h = x;
         for (i, l) in self.layers.iter().enumerate() {
-            let z = l.forward(&h);
+            let (z, y) = l.forward_act(&h, self.act(i));
             inputs.push(h);
-            h = activation_forward(self.act(i), &z);
+            h = y;
             pre.push(z);
         }
         MlpTape {
@@ -92,11 +92,12 @@ impl Mlp {
     pub fn backward(&mut self, tape: &MlpTape, dy: &Mat, need_dx: bool) -> Option<Mat> {
         let mut g = dy.clone();
         for i in (0..self.layers.len()).rev() {
-            let dz = activation_backward(self.act(i), &tape.pre[i], &g);
+            let dz = activation_backward(self.act(i), &tape.pre[i], g);
             self.layers[i].backward_params(&tape.inputs[i], &dz);
-            if i > 0 || need_dx {
-                g = self.layers[i].backward_input(&dz);
+            if i == 0 && !need_dx {
+                return None;
             }
+            g = self.layers[i].backward_input(&dz);
         }
         need_dx.then_some(g)
     }
@@ -106,7 +107,7 @@ impl Mlp {
     pub fn input_grad(&self, tape: &MlpTape, dy: &Mat) -> Mat {
         let mut g = dy.clone();
         for i in (0..self.layers.len()).rev() {
-            let dz = activation_backward(self.act(i), &tape.pre[i], &g);
+            let dz = activation_backward(self.act(i), &tape.pre[i], g);
             g = self.layers[i].backward_input(&dz);
         }
         g

@@ -117,8 +117,8 @@ impl ScoreNet {
 
     /// The time embedding (output of the cond MLP) for times `t`.
     pub fn time_embedding(&self, t: &[f32]) -> Mat {
-        let c1 = self.cond0.forward(&self.embed.forward(t));
-        self.cond2.forward(&activation_forward(MISH, &c1))
+        let m1 = self.cond0.forward_act(&self.embed.forward(t), MISH).1;
+        self.cond2.forward(&m1)
     }
 
     /// ε̂ in evaluation mode (dropout off) for `x_t [act, B]`, `t [B]`, `s [obs, B]`: what the
@@ -126,17 +126,16 @@ impl ScoreNet {
     /// reused across the blocks); equal to [`ScoreNet::forward_tape`]'s output up to summation
     /// rounding.
     pub fn forward(&self, x_t: &Mat, t: &[f32], s: &Mat) -> Mat {
-        let mut c = self.cond0.forward(&self.embed.forward(t));
-        activation_in_place(MISH, &mut c);
+        let c = self.cond0.forward_act(&self.embed.forward(t), MISH).1;
         let input = vstack(&[x_t, s, &self.cond2.forward(&c)]);
         let mut h = self.fc.forward(&input);
         let mut ln = Mat::zeros(h.nrows(), h.ncols());
         let mut f1 = Mat::zeros(self.spec.ff, h.ncols());
+        let mut g = Mat::zeros(self.spec.ff, h.ncols());
         for b in &self.blocks {
             b.layer_norm.forward_into(&h, &mut ln);
-            b.fc1.forward_into(&ln, &mut f1);
-            activation_in_place(MISH, &mut f1);
-            b.fc2.forward_add(&f1, &mut h);
+            b.fc1.forward_act_into(&ln, MISH, &mut f1, &mut g);
+            b.fc2.forward_add(&g, &mut h);
         }
         activation_in_place(MISH, &mut h);
         self.out_fc.forward(&h)
@@ -155,8 +154,7 @@ impl ScoreNet {
 
     fn run(&self, x_t: &Mat, t: &[f32], s: &Mat, mut train: Option<&mut Rng>) -> ScoreNetTape {
         let emb = self.embed.forward(t);
-        let c1 = self.cond0.forward(&emb);
-        let m1 = activation_forward(MISH, &c1);
+        let (c1, m1) = self.cond0.forward_act(&emb, MISH);
         let temb = self.cond2.forward(&m1);
         let input = vstack(&[x_t, s, &temb]);
         let mut h = self.fc.forward(&input);
@@ -170,9 +168,8 @@ impl ScoreNet {
                 None => (h.clone(), None),
             };
             let (ln_out, ln) = b.layer_norm.forward(&d);
-            let f1 = b.fc1.forward(&ln_out);
-            let g = activation_forward(MISH, &f1);
-            h += b.fc2.forward(&g);
+            let (f1, g) = b.fc1.forward_act(&ln_out, MISH);
+            b.fc2.forward_add(&g, &mut h);
             blocks.push(BlockTape {
                 mask,
                 ln,
@@ -199,17 +196,17 @@ impl ScoreNet {
     pub fn backward(&mut self, tape: &ScoreNetTape, dy: &Mat) {
         self.out_fc.backward_params(&tape.o, dy);
         let do_ = self.out_fc.backward_input(dy);
-        let mut dh = activation_backward(MISH, &tape.h, &do_);
+        let mut dh = activation_backward(MISH, &tape.h, do_);
         // each block is h + f(h): the identity path passes dh through, f adds its own term
         for (b, bt) in self.blocks.iter_mut().zip(&tape.blocks).rev() {
             b.fc2.backward_params(&bt.g, &dh);
             let dg = b.fc2.backward_input(&dh);
-            let df1 = activation_backward(MISH, &bt.f1, &dg);
+            let df1 = activation_backward(MISH, &bt.f1, dg);
             b.fc1.backward_params(&bt.ln_out, &df1);
             let dln = b.fc1.backward_input(&df1);
             let dd = b.layer_norm.backward(&bt.ln, &dln);
             let dd = match &bt.mask {
-                Some(m) => Dropout::backward(m, &dd),
+                Some(m) => Dropout::backward(m, dd),
                 None => dd,
             };
             dh += dd;
@@ -220,7 +217,7 @@ impl ScoreNet {
         let dtemb = dinput.rows(skip, self.spec.cond).into_owned();
         self.cond2.backward_params(&tape.m1, &dtemb);
         let dm1 = self.cond2.backward_input(&dtemb);
-        let dc1 = activation_backward(MISH, &tape.c1, &dm1);
+        let dc1 = activation_backward(MISH, &tape.c1, dm1);
         self.cond0.backward_params(&tape.emb, &dc1);
     }
 
