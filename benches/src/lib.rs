@@ -116,8 +116,8 @@ fn running(pid: u32) -> bool {
 }
 
 /// On SIGINT, SIGTERM or SIGHUP: SIGTERM to every child started through this module, up to
-/// [`CHILDREN_GRACE`] for them to finish (a trainer writes its snapshot), then exit 130. Without
-/// it a signalled benchmark would leave its servers and trainers running.
+/// 30 s (`CHILDREN_GRACE`) for them to finish (a trainer writes its snapshot), then exit 130.
+/// Without it a signalled benchmark would leave its servers and trainers running.
 pub fn stop_children_on_signal(me: &'static str) -> Result<()> {
     ctrlc::set_handler(move || {
         STOPPING.store(true, Ordering::SeqCst);
