@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, anyhow, bail};
 use hdrhistogram::Histogram;
 use srpo_client::PolicyClient;
+use srpo_tests::procs::is_running;
 use srpo_wire::MAX_ACT;
 
 /// `given`, or the binary `name` next to this one; an error naming the package that builds it
@@ -105,16 +106,6 @@ fn signal_term(pid: u32) {
         .status();
 }
 
-/// Whether `pid` still runs: it exists and is not a zombie waiting to be reaped.
-fn running(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
-        // the state follows the command name, which is in parentheses and may hold spaces
-        stat.rsplit_once(')')
-            .and_then(|(_, rest)| rest.split_whitespace().next())
-            .is_some_and(|state| state != "Z" && state != "X")
-    })
-}
-
 /// On SIGINT, SIGTERM or SIGHUP: SIGTERM to every child started through this module, up to
 /// 30 s (`CHILDREN_GRACE`) for them to finish (a trainer writes its snapshot), then exit 130.
 /// Without it a signalled benchmark would leave its servers and trainers running.
@@ -128,7 +119,7 @@ pub fn stop_children_on_signal(me: &'static str) -> Result<()> {
         );
         pids.iter().copied().for_each(signal_term);
         let deadline = Instant::now() + CHILDREN_GRACE;
-        while pids.iter().any(|&p| running(p)) && Instant::now() < deadline {
+        while pids.iter().any(|&p| is_running(p)) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(20));
         }
         std::process::exit(130);

@@ -2,7 +2,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use srpo_tests::HANG;
-use srpo_tests::procs::{Proc, c_example, cargo_bin};
+use srpo_tests::procs::{Proc, c_example, cargo_bin, is_running};
 
 #[test]
 fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
@@ -231,15 +231,6 @@ fn catches_sigterm(pid: u32) -> bool {
     })
 }
 
-/// Whether `pid` exists and is not a zombie.
-fn running(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
-        stat.rsplit_once(')')
-            .and_then(|(_, rest)| rest.split_whitespace().next())
-            .is_some_and(|state| state != "Z" && state != "X")
-    })
-}
-
 /// SIGTERM to srpo-quality stops the trainer it started too, which writes its snapshot, and
 /// exits 130: nothing keeps running, and the same command continues from the snapshot.
 #[test]
@@ -289,7 +280,7 @@ fn srpo_quality_stops_its_trainer_on_sigterm_and_keeps_the_snapshot() {
         "{stderr}"
     );
     // the orphaned zombie is reaped by init a moment later; a live trainer would stay
-    while running(trainer) {
+    while is_running(trainer) {
         assert!(Instant::now() < deadline, "srpo-train {trainer} still runs");
         std::thread::sleep(Duration::from_millis(20));
     }
