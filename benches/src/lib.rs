@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, anyhow, bail};
 use hdrhistogram::Histogram;
 use srpo_client::PolicyClient;
-use srpo_tests::procs::is_running;
+use srpo_tests::procs::{is_running, send_signal};
 use srpo_wire::MAX_ACT;
 
 /// `given`, or the binary `name` next to this one; an error naming the package that builds it
@@ -86,35 +86,32 @@ pub fn output(mut cmd: Command) -> std::io::Result<Output> {
 pub fn stop(mut child: Child) {
     signal_term(child.id());
     let deadline = Instant::now() + Duration::from_secs(3);
-    while Instant::now() < deadline {
-        if let Ok(Some(_)) = child.try_wait() {
-            forget(child.id());
-            return;
+    while !matches!(child.try_wait(), Ok(Some(_))) {
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            break;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    let _ = child.kill();
-    let _ = child.wait();
     forget(child.id());
 }
 
-/// SIGTERM through kill(1) (no `unsafe` libc call); a process already gone is not an error.
+/// SIGTERM; a process already gone is not an error.
 fn signal_term(pid: u32) {
-    let _ = Command::new("kill")
-        .args(["-TERM", &pid.to_string()])
-        .stderr(Stdio::null())
-        .status();
+    let _ = send_signal(pid, "-TERM");
 }
 
 /// On SIGINT, SIGTERM or SIGHUP: SIGTERM to every child started through this module, up to
 /// 30 s (`CHILDREN_GRACE`) for them to finish (a trainer writes its snapshot), then exit 130.
-/// Without it a signalled benchmark would leave its servers and trainers running.
-pub fn stop_children_on_signal(me: &'static str) -> Result<()> {
+/// Without it a signalled benchmark would leave its servers and trainers running. `hint` ends
+/// the message it prints (what the user can do next, or "").
+pub fn stop_children_on_signal(me: &'static str, hint: &'static str) -> Result<()> {
     ctrlc::set_handler(move || {
         STOPPING.store(true, Ordering::SeqCst);
         let pids = children().clone();
         eprintln!(
-            "\n{me}: stopping; {} child process(es) first (run the same command again to continue)",
+            "\n{me}: stopping; {} child process(es) first{hint}",
             pids.len()
         );
         pids.iter().copied().for_each(signal_term);

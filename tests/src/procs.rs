@@ -179,6 +179,16 @@ pub fn is_running(pid: u32) -> bool {
     })
 }
 
+/// Sends signal `sig` (`-TERM`, `-STOP`, …) to process `pid` with kill(1), which needs no
+/// `unsafe` libc call; whether kill(1) succeeded (a process already gone is a failure).
+pub fn send_signal(pid: u32, sig: &str) -> std::io::Result<bool> {
+    let status = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .stderr(Stdio::null())
+        .status()?;
+    Ok(status.success())
+}
+
 /// Open file descriptors of a process (`/proc/PID/fd`).
 pub fn open_fds(pid: u32) -> Option<usize> {
     Some(std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count())
@@ -224,11 +234,9 @@ impl Proc {
 
     /// Sends a signal (`-STOP`, `-CONT`, `-INT`, …) with kill(1); panics if it cannot.
     pub fn signal(&self, sig: &str) {
-        let status = Command::new("kill")
-            .args([sig, &self.child.id().to_string()])
-            .status()
+        let sent = send_signal(self.child.id(), sig)
             .unwrap_or_else(|e| panic!("kill {sig} {}: {e}", self.name));
-        assert!(status.success(), "kill {sig} {}", self.name);
+        assert!(sent, "kill {sig} {}", self.name);
     }
 
     /// SIGKILL and reap.
@@ -240,9 +248,7 @@ impl Proc {
     /// SIGTERM, then wait up to `timeout` for a clean exit; returns whether it exited 0.
     pub fn terminate(&mut self, timeout: Duration) -> bool {
         // (a child that has just exited cannot be signalled; the wait below sees it)
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
+        let _ = send_signal(self.child.id(), "-TERM");
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline {
             if let Ok(Some(status)) = self.child.try_wait() {

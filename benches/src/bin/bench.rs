@@ -25,8 +25,8 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
 use srpo_benches::{
-    StepTimes, new_hist, pendulum_episodes, sibling_bin, spawn, stop, stop_children_on_signal,
-    wait_if_stopping,
+    StepTimes, new_hist, output, pendulum_episodes, sibling_bin, spawn, stop,
+    stop_children_on_signal, wait_if_stopping,
 };
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
@@ -205,7 +205,7 @@ fn main() -> Result<()> {
             }
         }
         None => {
-            stop_children_on_signal("srpo-bench")?;
+            stop_children_on_signal("srpo-bench", "")?;
             let done = orchestrate(&cli);
             if done.is_err() {
                 wait_if_stopping();
@@ -1005,22 +1005,22 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                 0
             };
             // the C++ process inherits this one's CPU affinity (--pin)
-            let out = Command::new(&cpp)
-                .args(["--service", &service, "--domain", &ctx.domain])
+            let mut cmd = Command::new(&cpp);
+            cmd.args(["--service", &service, "--domain", &ctx.domain])
                 .arg("--iox-root")
                 .arg(&root)
                 .args(["--wait", wait, "--timeout-ms", "5000"])
                 .args(["--block-spin-us", &block_spin.to_string()])
                 .args(["--ping", &n.to_string(), "--warmup", &warm.to_string()])
-                .args(["--gap-us", &gap.as_micros().to_string(), "--samples"])
-                .output();
+                .args(["--gap-us", &gap.as_micros().to_string(), "--samples"]);
+            let out = output(cmd);
             stop(child);
             let out = out.with_context(|| cpp.display().to_string())?;
             if !out.status.success() {
                 bail!(
-                    "{}: {}",
+                    "{} failed ({}); its messages are above",
                     cpp.display(),
-                    String::from_utf8_lossy(&out.stderr).trim()
+                    out.status
                 );
             }
             for line in String::from_utf8_lossy(&out.stdout).lines() {

@@ -161,7 +161,9 @@ struct Ctx<'a> {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    if let Err(e) = stop_children_on_signal("srpo-quality") {
+    if let Err(e) =
+        stop_children_on_signal("srpo-quality", " (run the same command again to continue)")
+    {
         eprintln!("srpo-quality: {e:#}");
         return std::process::ExitCode::FAILURE;
     }

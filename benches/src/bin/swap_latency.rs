@@ -5,12 +5,13 @@
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
 use clap::Parser;
+use srpo_benches::{sibling_bin, spawn, stop, stop_children_on_signal};
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 
@@ -18,8 +19,8 @@ use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 #[derive(Debug, Parser)]
 #[command(name = "srpo-swap-latency", version, about)]
 struct Cli {
-    /// Versions to write.
-    #[arg(long, default_value_t = 100)]
+    /// Versions to write (at least 1).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
     swaps: u64,
     /// Pause between versions, ms.
     #[arg(long, default_value_t = 100)]
@@ -37,17 +38,13 @@ struct Cli {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    let server_bin = cli.server_bin.clone().unwrap_or_else(|| {
-        std::env::current_exe()
-            .unwrap_or_default()
-            .with_file_name("srpo-server")
-    });
-    if !server_bin.exists() {
-        bail!(
-            "{} not found; build it with `cargo build --release -p srpo-server`",
-            server_bin.display()
-        );
-    }
+    let server_bin = sibling_bin(
+        cli.server_bin.as_deref(),
+        "srpo-server",
+        "srpo-server",
+        "--server-bin",
+    )?;
+    stop_children_on_signal("srpo-swap-latency", "")?;
     let dir = tempfile::tempdir()?;
     let models = dir.path().join("models");
     std::fs::create_dir(&models)?;
@@ -64,8 +61,8 @@ fn main() -> Result<()> {
     let domain = format!("swap{}", std::process::id());
     let shm_domain = domain.clone();
     let root = dir.path().join("iox");
-    let mut server = Command::new(&server_bin)
-        .arg("--models")
+    let mut cmd = Command::new(&server_bin);
+    cmd.arg("--models")
         .arg(&models)
         .args([
             "--service",
@@ -78,9 +75,8 @@ fn main() -> Result<()> {
         .args(["--poll-ms", &cli.poll_ms.to_string(), "--domain", &domain])
         .arg("--iox-root")
         .arg(&root)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .spawn()?;
+        .env("RUST_LOG", "warn");
+    let server = spawn(cmd)?;
     let opts = ClientOptions {
         wait: WaitMode::Spin,
         connect_timeout: Duration::from_secs(10),
@@ -107,31 +103,27 @@ fn main() -> Result<()> {
     });
     // the first answer (version 1) tells us the querier is up
     let _ = rx.recv_timeout(Duration::from_secs(15));
-    let mut lat_ms = Vec::new();
-    for v in 2..=stop_at {
-        std::thread::sleep(Duration::from_millis(cli.interval_ms));
-        write(v)?;
-        let renamed = Instant::now();
-        loop {
-            match rx.recv_timeout(Duration::from_secs(10)) {
-                Ok((seen, at)) if seen == v => {
-                    lat_ms.push(at.saturating_duration_since(renamed).as_secs_f64() * 1e3);
-                    break;
-                }
-                Ok(_) => {}
-                Err(_) => {
-                    let _ = server.kill();
-                    bail!("version {v} was not served within 10 s");
+    let measured = (2..=stop_at)
+        .map(|v| -> Result<f64> {
+            std::thread::sleep(Duration::from_millis(cli.interval_ms));
+            write(v)?;
+            let renamed = Instant::now();
+            loop {
+                match rx.recv_timeout(Duration::from_secs(10)) {
+                    Ok((seen, at)) if seen == v => {
+                        return Ok(at.saturating_duration_since(renamed).as_secs_f64() * 1e3);
+                    }
+                    Ok(_) => {}
+                    Err(_) => bail!("version {v} was not served within 10 s"),
                 }
             }
-        }
-    }
-    let _ = Command::new("kill")
-        .args(["-TERM", &server.id().to_string()])
-        .status();
-    let _ = server.wait();
+        })
+        .collect::<Result<Vec<f64>>>();
+    // stopped on every path, so a failed swap leaves no server behind
+    stop(server);
     let _ = querier.join();
     srpo_tests::procs::remove_shm_leftovers(&shm_domain);
+    let mut lat_ms = measured?;
     lat_ms.sort_by(f64::total_cmp);
     let q = |p: f64| lat_ms[((lat_ms.len() - 1) as f64 * p) as usize];
     println!(
