@@ -31,6 +31,11 @@ pub fn sibling_bin(given: Option<&Path>, name: &str, package: &str, flag: &str) 
     Ok(path)
 }
 
+/// `given` (`--server-bin`), or the `srpo-server` next to this binary.
+pub fn server_bin(given: Option<&Path>) -> Result<PathBuf> {
+    sibling_bin(given, "srpo-server", "srpo-server", "--server-bin")
+}
+
 /// The children alive now, so that a signal to this process reaches them too.
 static CHILDREN: Mutex<Vec<u32>> = Mutex::new(Vec::new());
 

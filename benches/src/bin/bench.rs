@@ -25,7 +25,7 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
 use srpo_benches::{
-    StepTimes, new_hist, output, pendulum_episodes, sibling_bin, spawn, stop,
+    StepTimes, new_hist, output, pendulum_episodes, server_bin, spawn, stop,
     stop_children_on_signal, wait_if_stopping,
 };
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
@@ -702,12 +702,7 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
 
 fn orchestrate(cli: &Cli) -> Result<()> {
     let me = std::env::current_exe()?;
-    let server_bin = sibling_bin(
-        cli.server_bin.as_deref(),
-        "srpo-server",
-        "srpo-server",
-        "--server-bin",
-    )?;
+    let server_bin = server_bin(cli.server_bin.as_deref())?;
     if cli.pin {
         pin_to(0);
     }

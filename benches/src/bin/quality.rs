@@ -15,8 +15,8 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::Parser;
 use serde_json::{Value, json};
 use srpo_benches::{
-    StepTimes, output, pendulum_episodes, sibling_bin, spawn, stop, stop_children_on_signal,
-    wait_if_stopping,
+    StepTimes, output, pendulum_episodes, server_bin, sibling_bin, spawn, stop,
+    stop_children_on_signal, wait_if_stopping,
 };
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::ModelFile;
@@ -471,12 +471,7 @@ fn run(cli: &Cli) -> Result<()> {
             "srpo-train",
             "--train-bin",
         )?,
-        server_bin: sibling_bin(
-            cli.server_bin.as_deref(),
-            "srpo-server",
-            "srpo-server",
-            "--server-bin",
-        )?,
+        server_bin: server_bin(cli.server_bin.as_deref())?,
         env,
         dataset,
         iox_root: tempfile::tempdir()?,

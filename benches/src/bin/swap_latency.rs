@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
 use clap::Parser;
-use srpo_benches::{sibling_bin, spawn, stop, stop_children_on_signal};
+use srpo_benches::{server_bin, spawn, stop, stop_children_on_signal};
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 
@@ -38,12 +38,7 @@ struct Cli {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    let server_bin = sibling_bin(
-        cli.server_bin.as_deref(),
-        "srpo-server",
-        "srpo-server",
-        "--server-bin",
-    )?;
+    let server_bin = server_bin(cli.server_bin.as_deref())?;
     stop_children_on_signal("srpo-swap-latency", "")?;
     let dir = tempfile::tempdir()?;
     let models = dir.path().join("models");
