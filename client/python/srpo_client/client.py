@@ -40,7 +40,30 @@ def iceoryx_config(domain: Optional[str] = None, iox_root: Optional[str] = None)
     return config
 
 
-class PolicyClient:
+def _delete_ports(ports):
+    """Deletes iceoryx2 ports given in creation order, newest first: ports go before their
+    services and the node (iceoryx2 #1971). One already gone or None is skipped."""
+    for p in reversed(ports):
+        if p is None:
+            continue
+        try:
+            p.delete()
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+
+
+class _Closing:
+    """A context manager whose exit calls `close()`."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+class PolicyClient(_Closing):
     """A connection to one srpo-server service.
 
     `act(obs)` returns `(action, model_version)`. `wait="spin"` busy-polls for the answer
@@ -220,12 +243,7 @@ class PolicyClient:
         return errors.ServerGone(f"no server on service {self.service!r}")
 
     def _release_ports(self):
-        # ports before their services and the node, newest first (iceoryx2 #1971)
-        for p in reversed(self._ports):
-            try:
-                p.delete()
-            except Exception:  # noqa: BLE001 - already gone
-                pass
+        _delete_ports(self._ports)
         self._ports = []
         self._svc = self._client = self._notifier = self._listener = None
 
@@ -235,13 +253,6 @@ class PolicyClient:
         # the node has no explicit delete in the Python binding: dropping the last reference
         # after the ports releases it
         self._node = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
 
     def __del__(self):
         self.close()

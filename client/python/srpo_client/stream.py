@@ -11,7 +11,7 @@ import iceoryx2 as iox2
 import numpy as np
 
 from . import errors
-from .client import _ipc, iceoryx_config
+from .client import _Closing, _delete_ports, _ipc, iceoryx_config
 from .wire import (
     ACTION_REPLAY,
     ATTR_ACT_DIM,
@@ -80,28 +80,17 @@ def _event(node, name: str):
         raise errors.ServerGone(f"event {name!r} not there") from e
 
 
-class _Endpoint:
-    """Ports released newest first, then the node (idempotent); a context manager."""
+class _Endpoint(_Closing):
+    """`_PORTS` in creation order, released newest first, then the node (idempotent); a
+    context manager."""
 
     _PORTS: tuple = ()
 
     def close(self):
+        _delete_ports([getattr(self, name, None) for name in self._PORTS])
         for name in self._PORTS:
-            port = getattr(self, name, None)
-            if port is not None:
-                try:
-                    port.delete()
-                except Exception:  # noqa: BLE001 - already gone
-                    pass
-                setattr(self, name, None)
+            setattr(self, name, None)
         self._node = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
 
 
 class ObservationPublisher(_Endpoint):
@@ -109,7 +98,7 @@ class ObservationPublisher(_Endpoint):
     or a `[count, obs_dim]` batch (count ≤ 64). A full server buffer is retried until
     `timeout` (then `Timeout`); no subscribing server is `ServerGone`."""
 
-    _PORTS = ("_wake", "_pub")
+    _PORTS = ("_pub", "_wake")
 
     def __init__(
         self,
@@ -195,7 +184,7 @@ class ActionSubscriber(_Endpoint):
     (waits up to `timeout`, spinning or sleeping on the server's wake-up event). Replays of
     actions already seen are skipped; `gaps` counts sequence numbers a source skipped."""
 
-    _PORTS = ("_listener", "_sub")
+    _PORTS = ("_sub", "_listener")
 
     def __init__(
         self,
