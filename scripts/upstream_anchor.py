@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The official SRPO code's three stages on an npz file, the way ../shared/QUALITY-ANCHOR.md ran
+"""The official SRPO code's three stages on an npz file, as the project's quality anchor ran
 them: docs/QUALITY.md's figures for "the official implementation at the same budget".
 
     python scripts/upstream_anchor.py --upstream SRPO_CHECKOUT behavior --data D.npz --out DIR --steps 10000
@@ -62,7 +62,10 @@ class Batches:
 def load(path, reward_factor):
     d = np.load(path)
     keep = ~d["timeouts"].astype(bool)
-    col = lambda key: torch.from_numpy(d[key][keep]).float()  # noqa: E731
+
+    def col(key):
+        return torch.from_numpy(d[key][keep]).float()
+
     return {
         "s": col("observations"),
         "a": col("actions"),
@@ -101,7 +104,6 @@ def main():
     sdim, adim = data.arrays["s"].shape[1], data.arrays["a"].shape[1]
     os.makedirs(cli.out, exist_ok=True)
     ckpt = functools.partial(os.path.join, cli.out)
-    mps = vp_alpha_sigma
     start = time.time()
 
     def progress(i, what):
@@ -110,7 +112,7 @@ def main():
             print(f"{cli.stage} {i + 1}/{cli.steps} {el:.0f} s {(i + 1) / el:.2f} steps/s {what()}", flush=True)
 
     if cli.stage == "behavior":
-        m = SRPO_Behavior(sdim + adim, adim, mps, args)
+        m = SRPO_Behavior(sdim + adim, adim, vp_alpha_sigma, args)
         for i in range(cli.steps):
             m.update_behavior(data.sample(cli.batch))
             progress(i, lambda: f"loss {m.loss.item():.4f}")
@@ -122,7 +124,7 @@ def main():
             progress(i, lambda: f"q_loss {m.q[0].q_loss.item():.4f} v_loss {m.q[0].v_loss.item():.4f}")
         torch.save(m.q[0].state_dict(), ckpt("critic_ckpt.pth"))
     else:
-        m = SRPO(sdim + adim, adim, mps, args)
+        m = SRPO(sdim + adim, adim, vp_alpha_sigma, args)
         behavior = torch.load(ckpt("behavior_ckpt.pth"))
         m.load_state_dict({k: v for k, v in behavior.items() if "diffusion_behavior" in k}, strict=False)
         m.q[0].load_state_dict(torch.load(ckpt("critic_ckpt.pth")))
