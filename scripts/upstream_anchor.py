@@ -15,7 +15,7 @@ gets from D4RL and its launch scripts:
   observations from the file, `terminals` as done; rewards × --reward-factor (0.178, upstream's
   locomotion rule on D4RL halfcheetah-medium-v2);
 - upstream's batch sampler: a fresh permutation per pass, read in contiguous batches;
-- the VP schedule (β₀ 0.1, β₁ 20), one torch thread, `torch.manual_seed(--seed)`;
+- the VP schedule (β₀ 0.1, β₁ 20, from torch_side_by_side.py), one torch thread, `torch.manual_seed(--seed)`;
 - the policy stage's cosine schedule over --steps (upstream: n_policy_epochs × 10k).
 
 Writes DIR/behavior_ckpt.pth, DIR/critic_ckpt.pth (`IQL_Critic.state_dict()`, the layout
@@ -32,12 +32,7 @@ import time
 
 import numpy as np
 import torch
-
-
-def vp_alpha_sigma(t, beta_0=0.1, beta_1=20.0):
-    """α_t and σ_t of the VP SDE at times t."""
-    log_alpha = -0.25 * t**2 * (beta_1 - beta_0) - 0.5 * t * beta_0
-    return torch.exp(log_alpha), torch.sqrt(1.0 - torch.exp(2.0 * log_alpha))
+from torch_side_by_side import marginal  # the VP schedule, β₀ 0.1, β₁ 20
 
 
 class Batches:
@@ -104,6 +99,11 @@ def main():
     sdim, adim = data.arrays["s"].shape[1], data.arrays["a"].shape[1]
     os.makedirs(cli.out, exist_ok=True)
     ckpt = functools.partial(os.path.join, cli.out)
+
+    def save(state, name):
+        # a crash mid-write leaves the previous file (or none), never a truncated one
+        torch.save(state, ckpt(name + ".tmp"))
+        os.replace(ckpt(name + ".tmp"), ckpt(name))
     start = time.time()
 
     def progress(i, what):
@@ -112,26 +112,26 @@ def main():
             print(f"{cli.stage} {i + 1}/{cli.steps} {el:.0f} s {(i + 1) / el:.2f} steps/s {what()}", flush=True)
 
     if cli.stage == "behavior":
-        m = SRPO_Behavior(sdim + adim, adim, vp_alpha_sigma, args)
+        m = SRPO_Behavior(sdim + adim, adim, marginal, args)
         for i in range(cli.steps):
             m.update_behavior(data.sample(cli.batch))
             progress(i, lambda: f"loss {m.loss.item():.4f}")
-        torch.save(m.state_dict(), ckpt("behavior_ckpt.pth"))
+        save(m.state_dict(), "behavior_ckpt.pth")
     elif cli.stage == "critic":
         m = SRPO_IQL(sdim + adim, adim, args)
         for i in range(cli.steps):
             m.update_iql(data.sample(cli.batch))
             progress(i, lambda: f"q_loss {m.q[0].q_loss.item():.4f} v_loss {m.q[0].v_loss.item():.4f}")
-        torch.save(m.q[0].state_dict(), ckpt("critic_ckpt.pth"))
+        save(m.q[0].state_dict(), "critic_ckpt.pth")
     else:
-        m = SRPO(sdim + adim, adim, vp_alpha_sigma, args)
+        m = SRPO(sdim + adim, adim, marginal, args)
         behavior = torch.load(ckpt("behavior_ckpt.pth"))
         m.load_state_dict({k: v for k, v in behavior.items() if "diffusion_behavior" in k}, strict=False)
         m.q[0].load_state_dict(torch.load(ckpt("critic_ckpt.pth")))
         for i in range(cli.steps):
             m.update_SRPO_policy(data.sample(cli.batch))
             progress(i, lambda: f"q {m.SRPO_policy.q.item():.3f}")
-        torch.save(m.SRPO_policy.state_dict(), ckpt("policy_ckpt.pth"))
+        save(m.SRPO_policy.state_dict(), "policy_ckpt.pth")
     print(json.dumps({"stage": cli.stage, "steps": cli.steps, "seconds": round(time.time() - start, 1)}), flush=True)
 
 
