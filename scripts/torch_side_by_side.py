@@ -62,12 +62,12 @@ class Block(nn.Module):
 class ScoreNet(nn.Module):
     """SRPO's ScoreNet_IDQL: ε̂(x_t, t, s)."""
 
-    def __init__(self, obs, act, hidden=256, blocks=3):
+    def __init__(self, obs, act, hidden=256, blocks=3, ff=1024):
         super().__init__()
         self.embed = nn.Sequential(Fourier(64))
         self.cond_model = nn.Sequential(nn.Linear(64, 128), nn.Mish(), nn.Linear(128, 128))
         self.fc = nn.Linear(act + obs + 128, hidden)
-        self.blocks = nn.ModuleList(Block(hidden) for _ in range(blocks))
+        self.blocks = nn.ModuleList(Block(hidden, ff) for _ in range(blocks))
         self.act = nn.Mish()
         self.out_fc = nn.Linear(hidden, act)
 

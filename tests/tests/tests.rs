@@ -33,6 +33,6 @@ mod serving;
 mod streaming;
 /// The trainer end to end: toys, Pendulum, resume, upstream checkpoints, train while serving.
 mod training;
-/// The trainer's networks, losses and SRPO gradient against PyTorch's golden fixture; the
-/// upstream `.pth` checkpoints import.
+/// The trainer's networks, losses and SRPO gradient against PyTorch's golden fixture; a 40-step
+/// behaviour-stage run against PyTorch's, step by step; the upstream `.pth` checkpoints import.
 mod training_golden;

@@ -1,3 +1,4 @@
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde_json::Value;
@@ -6,9 +7,10 @@ use srpo_model_format::import::{
     read_state_dict,
 };
 use srpo_nn::nets::{IqlCritic, Mlp, ScoreNet};
+use srpo_nn::rng::Rng;
 use srpo_nn::tensor::{Mat, vstack};
-use srpo_tests::hopper_dir;
-use srpo_train::stages::{behavior, critic, policy};
+use srpo_tests::{hopper_dir, testdata};
+use srpo_train::stages::{Batch, behavior, critic, policy};
 
 struct Fixture {
     g: Value,
@@ -255,4 +257,65 @@ fn pth_and_safetensors_checkpoints_import_alike() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("p.pth") && e.contains("q0.q1.0.weight"), "{e}");
+}
+
+/// A behaviour model read from a state_dict in `testdata/behavior-run/`.
+fn behavior_run_net(name: &str) -> ScoreNet {
+    let p = testdata().join("behavior-run").join(name);
+    let sd = read_state_dict(&p).unwrap_or_else(|e| panic!("{e}"));
+    let (c, s, a) = behavior_from_state_dict(&p, sd).unwrap_or_else(|e| panic!("{e}"));
+    ScoreNet::from_component(&c, s, a).expect("behaviour loads")
+}
+
+#[test]
+fn behaviour_stage_trains_like_pytorch_step_by_step() {
+    // PyTorch's run of upstream's update_behavior from the same initial weights and data, its
+    // draws (t, z, dropout masks) made by a copy of our Rng in BehaviorStage::step's order
+    // (testdata/make_behavior_run.py): what one-step parity cannot show — dropout in train
+    // mode, AdamW's moments and decay over steps — has to agree here
+    let dir = testdata().join("behavior-run");
+    let text = std::fs::read_to_string(dir.join("run.json")).expect("run.json");
+    let run: Value = serde_json::from_str(&text).expect("run.json parses");
+    let int = |k: &str| run[k].as_u64().unwrap_or_else(|| panic!("run.json: {k}"));
+    let (steps, n) = (int("steps") as usize, int("batch") as usize);
+    let losses = vec1(&run, "losses");
+    let (s, a) = (mat(&run, "s"), mat(&run, "a"));
+    let init = behavior_run_net("init.safetensors");
+    let want = behavior_run_net("final.safetensors");
+    let mut st = behavior::BehaviorStage::resume(init.clone(), scalar(&run, "lr"));
+    let mut rng = Rng::new(int("seed"));
+    for (k, want_loss) in losses.iter().enumerate().take(steps) {
+        let col = (k % (s.ncols() / n)) * n;
+        let zeros = |rows| Mat::zeros(rows, n);
+        let batch = Batch {
+            s: s.columns(col, n).into_owned(),
+            a: a.columns(col, n).into_owned(),
+            r: zeros(1),
+            s_next: zeros(s.nrows()),
+            d: zeros(1),
+        };
+        let l = st.step(&batch, &mut rng);
+        assert!(
+            (l - want_loss).abs() <= 1e-5 * want_loss.abs(),
+            "step {k}: loss {l} vs PyTorch {want_loss}"
+        );
+    }
+    // each tensor's change over the run, not its value: a wrong update would hide in the
+    // initial weights' size
+    let (t0, t1, got) = (init.to_tensors(), want.to_tensors(), st.net.to_tensors());
+    for (name, w0) in &t0 {
+        let delta = |t: &BTreeMap<String, _>| -> Vec<f32> {
+            let t: &srpo_model_format::Tensor = &t[name];
+            t.data.iter().zip(&w0.data).map(|(x, y)| x - y).collect()
+        };
+        let (d_want, d_got) = (delta(&t1), delta(&got));
+        let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        let err: Vec<f32> = d_got.iter().zip(&d_want).map(|(x, y)| x - y).collect();
+        assert!(
+            norm(&err) <= 1e-4 * norm(&d_want) + 1e-7,
+            "{name}: change over {steps} steps off by {} of {}",
+            norm(&err),
+            norm(&d_want)
+        );
+    }
 }
