@@ -24,23 +24,20 @@ import argparse
 import itertools
 import sys
 
-import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 from torch_side_by_side import ScoreNet, marginal  # upstream's modules in torch
+from upstream_anchor import load
 
 BANDS = [1e-3, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0]
 
 
 def rows(path, n, seed):
-    """n random (s, a) rows of a D4RL-layout npz (timeouts dropped, as upstream reads it)."""
-    d = np.load(path)
-    keep = ~d["timeouts"].astype(bool)
-    s = torch.from_numpy(d["observations"][keep]).float()
-    a = torch.from_numpy(d["actions"][keep]).float()
-    ix = torch.randperm(s.shape[0], generator=torch.Generator().manual_seed(seed))[:n]
-    return s[ix], a[ix]
+    """n random (s, a) rows of a D4RL-layout npz, read as upstream_anchor.py reads it."""
+    d = load(path, 1.0)
+    ix = torch.randperm(d["s"].shape[0], generator=torch.Generator().manual_seed(seed))[:n]
+    return d["s"][ix], d["a"][ix]
 
 
 def behavior(path, obs, act):
