@@ -464,6 +464,73 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
 }
 
 #[test]
+fn a_behaviour_stage_with_an_average_resumes_to_the_same_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = [
+        "--bandit",
+        "8gaussians",
+        "--bandit-samples",
+        "1000",
+        "--preset",
+        "tiny",
+        "--stage",
+        "behavior",
+        "--behavior-steps",
+        "600",
+    ];
+    let ema = [&base[..], &["--behavior-ema", "0.99"]].concat();
+    let stage =
+        |out: &Path| read_state_dict(&out.join("stages/behavior.safetensors")).expect("stage file");
+    train(&base, &dir.path().join("last"));
+    train(&ema, &dir.path().join("whole"));
+    assert_ne!(
+        stage(&dir.path().join("last")),
+        stage(&dir.path().join("whole")),
+        "the stage publishes the average, not the last iterate"
+    );
+
+    // interrupted after its first snapshot, then resumed: the average is in the snapshot
+    let split = dir.path().join("split");
+    let log = dir.path().join("split.log");
+    let mut cmd = trainer();
+    cmd.args(&ema)
+        .args(["--snapshot-secs", "0"])
+        .arg("--out")
+        .arg(&split);
+    let mut p = Proc::spawn("srpo-train", cmd, &log);
+    let snapshot = split.join("stages/behavior.resume.safetensors");
+    let deadline = Instant::now() + HANG;
+    while !snapshot.exists() {
+        assert!(Instant::now() < deadline, "no snapshot appeared");
+        assert!(
+            p.child.try_wait().expect("wait").is_none(),
+            "finished before the interrupt"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    p.signal("-INT");
+    let code = p.child.wait().expect("wait").code();
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert_eq!(code, Some(130), "Ctrl-C exits 130; log:\n{stderr}");
+    let held = read_state_dict(&snapshot).expect("snapshot");
+    assert!(
+        held.keys()
+            .any(|k| k.starts_with("ema.diffusion_behavior.")),
+        "the snapshot holds the average: {:?}",
+        held.keys().collect::<Vec<_>>()
+    );
+    train(&[&ema[..], &["--resume"]].concat(), &split);
+    assert_eq!(
+        stage(&dir.path().join("whole")),
+        stage(&split),
+        "resumed stage equals the uninterrupted one bit for bit"
+    );
+    // another decay does not reuse the stage
+    let refused = train_refused(&[&base[..], &["--behavior-ema", "0.999"]].concat(), &split);
+    assert!(refused.contains("--behavior-ema 0.99"), "{refused}");
+}
+
+#[test]
 fn upstream_checkpoints_train_only_the_policy() {
     let dir = tempfile::tempdir().expect("tempdir");
     // hopper dims (11/3) to match the upstream fixtures; random transitions

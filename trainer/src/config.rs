@@ -215,6 +215,9 @@ pub struct TrainConfig {
     pub baseline: bool,
     /// How ∇ₐQ is normalised.
     pub guidance_norm: GuidanceNorm,
+    /// Decay of the behaviour weights' moving average that the behaviour stage publishes; 0:
+    /// the last iterate, as upstream.
+    pub behavior_ema: f32,
     /// IQL expectile.
     pub expectile: f32,
     /// Reward rescaling.
@@ -249,6 +252,7 @@ impl TrainConfig {
             twin: Twin::Mean,
             baseline: false,
             guidance_norm,
+            behavior_ema: 0.0,
             expectile: if maze { 0.9 } else { 0.7 },
             reward_scale: RewardScale::for_task(task),
             policy_layers: if maze { 4 } else { 2 },

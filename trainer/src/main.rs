@@ -124,6 +124,12 @@ struct Cli {
     /// `--reward-scale locomotion --guidance-norm off --weighting vds`.
     #[arg(long, value_enum)]
     guidance_norm: Option<GuidanceNorm>,
+    /// Publish an exponential moving average of the behaviour model's weights with this decay
+    /// (e.g. 0.999) instead of the last iterate; 0 (the default) is upstream's last iterate.
+    /// At upstream's constant learning rate the last iterate is noisy, and the policy stage
+    /// follows that noise (docs/TRAINING.md).
+    #[arg(long, value_name = "DECAY")]
+    behavior_ema: Option<f32>,
     /// IQL expectile τ (default 0.7, 0.9 for AntMaze).
     #[arg(long)]
     expectile: Option<f32>,
@@ -270,6 +276,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         if cli.beta.is_none() {
             cfg.beta = default_beta(&task, n).0;
         }
+    }
+    if let Some(d) = cli.behavior_ema {
+        if !(0.0..1.0).contains(&d) {
+            bail!("--behavior-ema must be in [0, 1), got {d}");
+        }
+        cfg.behavior_ema = d;
     }
     if let Some(t) = cli.expectile {
         if !(0.0..1.0).contains(&t) {

@@ -203,6 +203,11 @@ fn settings_meta(stage: &str, cfg: &TrainConfig) -> impl Iterator<Item = (String
 /// flag): a finished stage or a snapshot made with other values is not reused.
 fn stage_settings(stage: &str, cfg: &TrainConfig) -> Vec<(&'static str, String, &'static str)> {
     match stage {
+        "behavior" => vec![(
+            "srpo.behavior_ema",
+            cfg.behavior_ema.to_string(),
+            "--behavior-ema",
+        )],
         "critic" => vec![("srpo.expectile", cfg.expectile.to_string(), "--expectile")],
         "policy" => {
             let mut v = vec![("srpo.objective", cfg.objective.name().into(), "--objective")];
@@ -551,9 +556,30 @@ fn existing<T>(
 fn network_tensors(file: &StageFile) -> BTreeMap<String, srpo_model_format::Tensor> {
     file.tensors
         .iter()
-        .filter(|(k, _)| !k.starts_with("opt") && !k.starts_with("sampler."))
+        .filter(|(k, _)| !k.starts_with("opt") && !k.starts_with("sampler.") && !k.starts_with(EMA))
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect()
+}
+
+/// A behaviour snapshot's moving average is its network's tensors under this prefix.
+const EMA: &str = "ema.";
+
+/// The tensors a snapshot holds under `prefix`, without it (`None` if it holds none).
+fn tensors_under(
+    file: &StageFile,
+    prefix: &str,
+) -> Option<BTreeMap<String, srpo_model_format::Tensor>> {
+    let t: BTreeMap<_, _> = file
+        .tensors
+        .iter()
+        .filter_map(|(k, v)| Some((k.strip_prefix(prefix)?.to_owned(), v.clone())))
+        .collect();
+    (!t.is_empty()).then_some(t)
+}
+
+/// A behaviour network's tensors under upstream's names.
+fn behavior_tensors(net: &ScoreNet) -> BTreeMap<String, srpo_model_format::Tensor> {
+    prefixed(srpo_model_format::schema::BEHAVIOR_PREFIX, net.to_tensors())
 }
 
 struct BehaviorRunner<'a> {
@@ -562,12 +588,10 @@ struct BehaviorRunner<'a> {
 }
 
 impl BehaviorRunner<'_> {
+    /// The stage file: the published network (the average, if the stage keeps one).
     fn weights(&self) -> StageFile {
         StageFile {
-            tensors: prefixed(
-                srpo_model_format::schema::BEHAVIOR_PREFIX,
-                self.st.net.to_tensors(),
-            ),
+            tensors: behavior_tensors(self.st.published()),
             meta: self.stream.meta_now(),
         }
     }
@@ -581,7 +605,10 @@ impl Runner for BehaviorRunner<'_> {
 
     fn snapshot(&self, k: u64) -> Result<(), TrainError> {
         let mut f = self.stream.file(k);
-        f.tensors.extend(self.weights().tensors);
+        f.tensors.extend(behavior_tensors(&self.st.net));
+        if let Some(e) = &self.st.ema {
+            f.tensors.extend(prefixed(EMA, behavior_tensors(&e.net)));
+        }
         f.put_adam("opt", &self.st.opt);
         f.save(&resume_path(self.stream.out, "behavior"))
     }
@@ -612,14 +639,22 @@ fn behavior_stage(
     let mut rng = stage_rng(cfg.seed, 1);
     let mut st = BehaviorStage::new(cfg.preset.behavior_spec, dims.0, dims.1, 3e-4, &mut rng);
     let (stream, start, snap) = open_stream(NAME, data, cfg, &plan, opts, fp, rng)?;
+    let mut ema_start = None;
     if let Some((file, path)) = snap {
         st = BehaviorStage::resume(load_behavior(&path, network_tensors(&file), dims)?, st.lr);
         file.take_adam(&path, "opt", &mut st.opt)?;
+        ema_start = tensors_under(&file, EMA)
+            .map(|t| load_behavior(&path, t, dims))
+            .transpose()?;
+    }
+    if cfg.behavior_ema > 0.0 {
+        st = st.with_ema(cfg.behavior_ema, ema_start);
     }
     let mut runner = BehaviorRunner { st, stream };
     let report = drive(NAME, &["loss"], &plan, start, opts, true, &mut runner)?;
     finish_stage(&opts.out, NAME, runner.weights(), plan.steps)?;
-    Ok((runner.st.net, report))
+    let st = runner.st;
+    Ok((st.ema.map_or(st.net, |e| e.net), report))
 }
 
 struct CriticRunner<'a> {
