@@ -351,6 +351,32 @@ fn policy_bits(path: &Path) -> Vec<Vec<u32>> {
         .collect()
 }
 
+/// Runs `srpo-train ARGS --out OUT` and interrupts it (Ctrl-C) once `file` appears; it must
+/// exit 130. Returns what it printed.
+fn interrupt_once(args: &[&str], out: &Path, file: &Path, log: &Path) -> String {
+    let mut cmd = trainer();
+    cmd.args(args).arg("--out").arg(out);
+    let mut p = Proc::spawn("srpo-train", cmd, log);
+    let deadline = Instant::now() + HANG;
+    while !file.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "{} did not appear",
+            file.display()
+        );
+        assert!(
+            p.child.try_wait().expect("wait").is_none(),
+            "finished before the interrupt"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    p.signal("-INT");
+    let code = p.child.wait().expect("wait").code();
+    let stderr = std::fs::read_to_string(log).unwrap_or_default();
+    assert_eq!(code, Some(130), "Ctrl-C exits 130; log:\n{stderr}");
+    stderr
+}
+
 #[test]
 fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -376,25 +402,9 @@ fn an_interrupted_run_resumes_to_the_same_model_as_an_uninterrupted_one() {
     let whole = train(&args, &dir.path().join("whole"));
 
     let split = dir.path().join("split");
-    let log = dir.path().join("split.log");
-    let mut cmd = trainer();
-    cmd.args(args).arg("--out").arg(&split);
-    let mut p = Proc::spawn("srpo-train", cmd, &log);
     // interrupt once the policy stage has written its first version
     let first = split.join("model-v00000001.safetensors");
-    let deadline = Instant::now() + HANG;
-    while !first.exists() {
-        assert!(Instant::now() < deadline, "no version appeared");
-        assert!(
-            p.child.try_wait().expect("wait").is_none(),
-            "finished before the interrupt"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    p.signal("-INT");
-    let code = p.child.wait().expect("wait").code();
-    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
-    assert_eq!(code, Some(130), "Ctrl-C exits 130; log:\n{stderr}");
+    let stderr = interrupt_once(&args, &split, &first, &dir.path().join("split.log"));
     assert!(
         stderr.contains("--resume"),
         "tells how to continue:\n{stderr}"
@@ -491,27 +501,14 @@ fn a_behaviour_stage_with_an_average_resumes_to_the_same_file() {
 
     // interrupted after its first snapshot, then resumed: the average is in the snapshot
     let split = dir.path().join("split");
-    let log = dir.path().join("split.log");
-    let mut cmd = trainer();
-    cmd.args(&ema)
-        .args(["--snapshot-secs", "0"])
-        .arg("--out")
-        .arg(&split);
-    let mut p = Proc::spawn("srpo-train", cmd, &log);
     let snapshot = split.join("stages/behavior.resume.safetensors");
-    let deadline = Instant::now() + HANG;
-    while !snapshot.exists() {
-        assert!(Instant::now() < deadline, "no snapshot appeared");
-        assert!(
-            p.child.try_wait().expect("wait").is_none(),
-            "finished before the interrupt"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    p.signal("-INT");
-    let code = p.child.wait().expect("wait").code();
-    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
-    assert_eq!(code, Some(130), "Ctrl-C exits 130; log:\n{stderr}");
+    let every_step = [&ema[..], &["--snapshot-secs", "0"]].concat();
+    interrupt_once(
+        &every_step,
+        &split,
+        &snapshot,
+        &dir.path().join("split.log"),
+    );
     let held = read_state_dict(&snapshot).expect("snapshot");
     assert!(
         held.keys()
