@@ -18,10 +18,11 @@ gets from D4RL and its launch scripts:
 - the VP schedule (β₀ 0.1, β₁ 20, from torch_side_by_side.py), one torch thread, `torch.manual_seed(--seed)`;
 - the policy stage's cosine schedule over --steps (upstream: n_policy_epochs × 10k).
 
-Writes DIR/behavior_ckpt.pth, DIR/critic_ckpt.pth (`IQL_Critic.state_dict()`, the layout
-`srpo-train --critic-ckpt` reads) and DIR/policy_ckpt.pth (`Dirac_Policy.state_dict()`, the
-layout `srpo-model import` reads); the policy stage reads the first two from DIR. A progress
-line every 1000 steps and a JSON line with the stage's seconds at the end. Needs torch and numpy.
+Writes DIR/behavior_ckpt.pth (with --ema also DIR/behavior_ema_ckpt.pth), DIR/critic_ckpt.pth
+(`IQL_Critic.state_dict()`, the layout `srpo-train --critic-ckpt` reads) and DIR/policy_ckpt.pth
+(`Dirac_Policy.state_dict()`, the layout `srpo-model import` reads); the policy stage reads the
+first two from DIR. A progress line every 1000 steps and a JSON line with the stage's seconds at
+the end. Needs torch and numpy.
 """
 import argparse
 import functools
@@ -83,6 +84,9 @@ def main():
     p.add_argument("--reward-factor", type=float, default=0.178)
     p.add_argument("--env", default="halfcheetah-medium-v2", help="upstream --env (selects τ and AWR's temperature)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="behavior: also write behavior_ema_ckpt.pth, an average of the weights with this decay "
+                   "from the initial ones (not upstream's; the training run is unchanged)")
     cli = p.parse_args()
 
     sys.path.insert(0, cli.upstream)
@@ -113,10 +117,17 @@ def main():
 
     if cli.stage == "behavior":
         m = SRPO_Behavior(sdim + adim, adim, marginal, args)
+        ema = {k: v.detach().clone() for k, v in m.state_dict().items()} if cli.ema > 0 else None
         for i in range(cli.steps):
             m.update_behavior(data.sample(cli.batch))
+            if ema is not None:
+                with torch.no_grad():
+                    for k, v in m.state_dict().items():
+                        ema[k].mul_(cli.ema).add_(v, alpha=1 - cli.ema)
             progress(i, lambda: f"loss {m.loss.item():.4f}")
         save(m.state_dict(), "behavior_ckpt.pth")
+        if ema is not None:
+            save(ema, "behavior_ema_ckpt.pth")
     elif cli.stage == "critic":
         m = SRPO_IQL(sdim + adim, adim, args)
         for i in range(cli.steps):
