@@ -28,14 +28,12 @@ fn load() -> Fixture {
         let sd = read_state_dict(&p).unwrap_or_else(|e| panic!("{e}"));
         (p, sd)
     };
-    let (p, sd) = read("behavior_hopper_seed0.pth");
-    let (bc, s, a) = behavior_from_state_dict(&p, sd).unwrap_or_else(|e| panic!("{e}"));
+    let behavior = behavior_net(&dir.join("behavior_hopper_seed0.pth"));
     assert_eq!(
-        (s, a),
+        (behavior.obs_dim(), behavior.act_dim()),
         (11, 3),
         "dims inferred from the behaviour checkpoint"
     );
-    let behavior = ScoreNet::from_component(&bc, s, a).expect("behaviour loads");
     let (p, sd) = read("critic_hopper_seed0.pth");
     let (cc, s, a) = critic_from_state_dict(&p, sd).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((s, a), (11, 3), "dims inferred from the critic checkpoint");
@@ -49,6 +47,13 @@ fn load() -> Fixture {
         critic,
         policy: Mlp::from_policy_weights(&m.policy),
     }
+}
+
+/// A behaviour model from an upstream state_dict (`.pth` or safetensors), dims inferred.
+fn behavior_net(p: &Path) -> ScoreNet {
+    let sd = read_state_dict(p).unwrap_or_else(|e| panic!("{e}"));
+    let (c, s, a) = behavior_from_state_dict(p, sd).unwrap_or_else(|e| panic!("{e}"));
+    ScoreNet::from_component(&c, s, a).expect("behaviour loads")
 }
 
 fn at<'a>(g: &'a Value, path: &str) -> &'a Value {
@@ -259,14 +264,6 @@ fn pth_and_safetensors_checkpoints_import_alike() {
     assert!(e.contains("p.pth") && e.contains("q0.q1.0.weight"), "{e}");
 }
 
-/// A behaviour model read from a state_dict in `testdata/behavior-run/`.
-fn behavior_run_net(name: &str) -> ScoreNet {
-    let p = testdata().join("behavior-run").join(name);
-    let sd = read_state_dict(&p).unwrap_or_else(|e| panic!("{e}"));
-    let (c, s, a) = behavior_from_state_dict(&p, sd).unwrap_or_else(|e| panic!("{e}"));
-    ScoreNet::from_component(&c, s, a).expect("behaviour loads")
-}
-
 #[test]
 fn behaviour_stage_trains_like_pytorch_step_by_step() {
     // PyTorch's run of upstream's update_behavior from the same initial weights and data, its
@@ -280,13 +277,13 @@ fn behaviour_stage_trains_like_pytorch_step_by_step() {
     let (steps, n) = (int("steps") as usize, int("batch") as usize);
     let losses = vec1(&run, "losses");
     let (s, a) = (mat(&run, "s"), mat(&run, "a"));
-    let init = behavior_run_net("init.safetensors");
-    let want = behavior_run_net("final.safetensors");
+    let init = behavior_net(&dir.join("init.safetensors"));
+    let want = behavior_net(&dir.join("final.safetensors"));
     let mut st = behavior::BehaviorStage::resume(init.clone(), scalar(&run, "lr"));
     let mut rng = Rng::new(int("seed"));
+    let zeros = |rows| Mat::zeros(rows, n);
     for (k, want_loss) in losses.iter().enumerate().take(steps) {
         let col = (k % (s.ncols() / n)) * n;
-        let zeros = |rows| Mat::zeros(rows, n);
         let batch = Batch {
             s: s.columns(col, n).into_owned(),
             a: a.columns(col, n).into_owned(),

@@ -653,8 +653,7 @@ fn behavior_stage(
     let mut runner = BehaviorRunner { st, stream };
     let report = drive(NAME, &["loss"], &plan, start, opts, true, &mut runner)?;
     finish_stage(&opts.out, NAME, runner.weights(), plan.steps)?;
-    let st = runner.st;
-    Ok((st.ema.map_or(st.net, |e| e.net), report))
+    Ok((runner.st.into_published(), report))
 }
 
 struct CriticRunner<'a> {

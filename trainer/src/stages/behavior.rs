@@ -121,6 +121,11 @@ impl BehaviorStage {
         self.ema.as_ref().map_or(&self.net, |e| &e.net)
     }
 
+    /// [`BehaviorStage::published`], taken.
+    pub fn into_published(self) -> ScoreNet {
+        self.ema.map_or(self.net, |e| e.net)
+    }
+
     /// One AdamW step on `batch`; returns the loss.
     pub fn step(&mut self, batch: &Batch, rng: &mut Rng) -> f32 {
         let n = batch.s.ncols();
