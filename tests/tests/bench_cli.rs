@@ -103,6 +103,56 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
     }
 }
 
+/// `--clients`: every client a fixed-rate loop, its ticks staggered or aligned; each row holds
+/// every client's requests.
+#[test]
+fn srpo_bench_runs_several_fixed_rate_clients_staggered_and_aligned() {
+    let bench = cargo_bin("srpo-benches", "srpo-bench");
+    let server = cargo_bin("srpo-server", "srpo-server");
+    let out = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let json = out.path().join("rows.json");
+    let (clients, n) = (3u64, 40u64);
+    let run = Command::new(&bench)
+        .args(["--policies", "srpo", "--batches", "", "--sizes", ""])
+        .args(["--n", &n.to_string(), "--rounds", "1", "--gap-us", "2000"])
+        .args(["--clients", &clients.to_string()])
+        .args(["--no-progress", "--max-seconds", "1200"])
+        .arg("--server-bin")
+        .arg(&server)
+        .arg("--out")
+        .arg(out.path())
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap_or_else(|e| panic!("running srpo-bench: {e}"));
+    assert!(
+        run.status.success(),
+        "srpo-bench failed:\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let text = std::fs::read_to_string(&json).unwrap_or_else(|e| panic!("{e}"));
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
+    for ticks in ["ticks staggered", "ticks aligned"] {
+        let label = format!("doorbell wake-ups, no spin, {clients} clients, {ticks}");
+        let row = rows
+            .iter()
+            .find(|r| r["transport"].as_str().is_some_and(|t| t.ends_with(&label)))
+            .unwrap_or_else(|| panic!("no `{label}` row in {text}"));
+        assert_eq!(row["clients"], clients, "{row}");
+        assert_eq!(row["n"], clients * n, "{row}");
+    }
+    let single = rows
+        .iter()
+        .find(|r| {
+            r["transport"]
+                .as_str()
+                .is_some_and(|t| t.ends_with("doorbell wake-ups, no spin"))
+        })
+        .unwrap_or_else(|| panic!("no single-client doorbell row in {text}"));
+    assert_eq!(single["n"], n, "{single}");
+}
+
 /// srpo-quality on the built-in Pendulum data at a test's size: the shared stages trained once
 /// and loaded by every policy run, every objective and seed evaluated through a real server
 /// next to a sampler, the report in three forms; a second invocation redoes nothing.

@@ -17,6 +17,7 @@ use std::net::{TcpListener, TcpStream};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Barrier;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -92,8 +93,10 @@ struct Cli {
     #[arg(long, default_value_t = 0)]
     gap_us: u64,
     /// Also measure SRPO in block mode with this many clients at once (threads of this
-    /// process, each its own connection, each sending its requests --gap-us apart), once with
-    /// doorbell wake-ups and once with iceoryx2's broadcast event; the rows give every
+    /// process, each its own connection, each a fixed-rate loop with one request every
+    /// --gap-us): with doorbell wake-ups, their ticks staggered evenly over one gap
+    /// (independent controllers) and aligned (controllers on one clock, every tick's requests
+    /// at once), and with iceoryx2's broadcast event, staggered; the rows give every
     /// request's latency. 0: no such rows.
     #[arg(long, default_value_t = 0)]
     clients: usize,
@@ -411,6 +414,9 @@ struct Variant {
     batch: usize,
     /// Clients sending at once (threads of the benchmark, each its own connection).
     clients: usize,
+    /// Several clients: all tick at the same instants (else their ticks are spread evenly
+    /// over one gap).
+    aligned: bool,
 }
 
 impl Variant {
@@ -436,7 +442,8 @@ impl Variant {
             label = format!("{label}, batch of {}", self.batch);
         }
         if self.clients > 1 {
-            label = format!("{label}, {} clients", self.clients);
+            let ticks = if self.aligned { "aligned" } else { "staggered" };
+            label = format!("{label}, {} clients, ticks {ticks}", self.clients);
         }
         label
     }
@@ -614,6 +621,7 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
         threads,
         batch: 1,
         clients: 1,
+        aligned: false,
     };
     let batches = cli
         .batches
@@ -636,9 +644,14 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
             out.push(v(kind, Transport::IoxBlock, false, 1));
             out.push(v(kind, Transport::IoxBlockEvent, false, 1));
             if cli.clients > 1 {
-                for t in [Transport::IoxBlock, Transport::IoxBlockEvent] {
+                for (t, aligned) in [
+                    (Transport::IoxBlock, false),
+                    (Transport::IoxBlock, true),
+                    (Transport::IoxBlockEvent, false),
+                ] {
                     out.push(Variant {
                         clients: cli.clients,
+                        aligned,
                         ..v(kind, t, false, 1)
                     });
                 }
@@ -691,6 +704,7 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
                 threads: 1,
                 batch: 1,
                 clients: 1,
+                aligned: false,
             });
         }
     }
@@ -938,9 +952,11 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                 doorbell: v.transport != Transport::IoxBlockEvent,
                 ..ctx.client_options(&root, mode, block_spin)
             };
-            // one client's run: warm up, then n requests `gap` apart
-            let run = |hist: &mut Histogram<u64>| -> Result<()> {
-                let mut c = PolicyClient::connect(&service, &opts)?;
+            // one client's run: warm up, then n requests `gap` apart; with `ticks` (several
+            // clients), each request at its tick, the first at the shared start + offset
+            let run = |hist: &mut Histogram<u64>,
+                       ticks: Option<(&Barrier, Duration)>|
+             -> Result<()> {
                 let mut out = vec![0f32; MAX_ACT * v.batch];
                 let mut once = |c: &mut PolicyClient| -> Result<()> {
                     if v.batch > 1 {
@@ -950,26 +966,55 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                     }
                     Ok(())
                 };
-                for _ in 0..warm {
-                    once(&mut c)?;
-                }
+                let ready = PolicyClient::connect(&service, &opts)
+                    .map_err(anyhow::Error::from)
+                    .and_then(|mut c| {
+                        for _ in 0..warm {
+                            once(&mut c)?;
+                        }
+                        Ok(c)
+                    });
+                // every client passes the start line, one that failed too, so none waits forever
+                let mut tick = ticks.map(|(start, offset)| {
+                    start.wait();
+                    Instant::now() + offset
+                });
+                let mut c = ready?;
                 for _ in 0..n {
-                    if !gap.is_zero() {
-                        std::thread::sleep(gap);
+                    match tick {
+                        Some(t) => std::thread::sleep(t.saturating_duration_since(Instant::now())),
+                        None if !gap.is_zero() => std::thread::sleep(gap),
+                        None => {}
                     }
                     let t = Instant::now();
                     once(&mut c)?;
                     hist.saturating_record(t.elapsed().as_nanos() as u64);
+                    if let Some(t) = &mut tick {
+                        // the next tick; those this answer overran are skipped, as a control
+                        // loop skips them
+                        *t += gap;
+                        let now = Instant::now();
+                        while *t < now && !gap.is_zero() {
+                            *t += gap;
+                        }
+                    }
                 }
                 Ok(())
             };
             let result = if v.clients > 1 {
+                let start = Barrier::new(v.clients);
                 std::thread::scope(|s| -> Result<()> {
                     let threads: Vec<_> = (0..v.clients)
-                        .map(|_| {
-                            s.spawn(|| {
+                        .map(|i| {
+                            let offset = if v.aligned {
+                                Duration::ZERO
+                            } else {
+                                gap * i as u32 / v.clients as u32
+                            };
+                            let start = &start;
+                            s.spawn(move || {
                                 let mut h = new_hist();
-                                run(&mut h).map(|()| h)
+                                run(&mut h, Some((start, offset))).map(|()| h)
                             })
                         })
                         .collect();
@@ -982,7 +1027,7 @@ fn measure(ctx: &mut Ctx, v: &Variant, cli: &Cli, gap: Duration) -> Result<Histo
                     Ok(())
                 })
             } else {
-                run(&mut hist)
+                run(&mut hist, None)
             };
             stop(child);
             result?;
