@@ -7,7 +7,8 @@
 //! [`registry`] holds the served model (behind an `ArcSwap`, so a reload is one
 //! pointer swap and in-flight requests finish on the version they started with) and every
 //! version of the model directory, with the operator's pin; [`reload`] is the watcher thread
-//! that rescans the directory on inotify events and on a polling interval; `serve` runs the
+//! that rescans the directory on inotify events and on a polling interval; [`cleanup`] is the
+//! thread that frees dead clients' slots; `serve` runs the
 //! request loop in spin or block mode and the status and control services; [`stats`] keeps
 //! the counters and the service-time histogram; [`metrics`] serves them to Prometheus.
 #![forbid(unsafe_code)]
@@ -16,6 +17,7 @@
 pub mod access;
 pub mod actor;
 mod answer;
+pub mod cleanup;
 pub mod config_file;
 pub mod metrics;
 pub mod registry;

@@ -79,7 +79,7 @@ struct Args {
     /// Most clients at once (sizes the shared memory).
     #[arg(long, default_value_t = 32)]
     max_clients: usize,
-    /// Interval between dead-client cleanups, ms.
+    /// Interval between dead-client cleanups, ms (on a thread of their own, off the request path).
     #[arg(long, default_value_t = 250)]
     cleanup_ms: u64,
     /// Rescan the model directory this often besides inotify events, ms (0: no hot reload).

@@ -76,10 +76,10 @@ struct State {
     wake_clients_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     doorbells: DoorbellNames,
     ringer: Ringer,
-    last_cleanup: Instant,
     /// Time between the last two requests.
     request_gap: Duration,
     last_request: Instant,
+    /// How often dead clients are cleaned up; the client count is refreshed as often.
     cleanup_interval: Duration,
     stats_interval: Option<Duration>,
 }
@@ -404,34 +404,13 @@ impl State {
         }
     }
 
-    /// Periodic work off the request path: dead-client cleanup, status, stats.
-    fn housekeeping(&mut self, node: &Node<ipc::Service>) {
+    /// Periodic work off the request path: status, stats, the client count (dead clients'
+    /// slots are freed by [`crate::cleanup`]'s thread).
+    fn housekeeping(&mut self) {
         self.serve_status();
         self.serve_control();
         if let Some(stream) = &mut self.stream {
             stream.replay_for_new_subscribers();
-        }
-        let before = self.policy_service.dynamic_config().number_of_clients();
-        if self.last_cleanup.elapsed() >= self.cleanup_interval {
-            let state = node.try_cleanup_dead_nodes();
-            let after = self.policy_service.dynamic_config().number_of_clients();
-            // a node that died inside another's cleanup stays listed as dead however often it
-            // is cleaned (docs/RELIABILITY.md): say so only when slots came back
-            if after < before {
-                tracing::info!(
-                    cleaned = state.cleanups,
-                    failed = state.failed_cleanups,
-                    clients = after,
-                    "removed dead nodes"
-                );
-            } else if state.cleanups > 0 || state.failed_cleanups > 0 {
-                tracing::debug!(
-                    cleaned = state.cleanups,
-                    failed = state.failed_cleanups,
-                    "dead nodes cleaned again"
-                );
-            }
-            self.last_cleanup = Instant::now();
         }
         let clients = self.policy_service.dynamic_config().number_of_clients();
         self.stats.counters().set_clients(clients);
@@ -506,6 +485,8 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
             "removed the resources of dead processes"
         );
     }
+    let cleaner =
+        crate::cleanup::spawn(node.config().clone(), config.cleanup_interval, stop.clone());
     let names = ServiceNames::new(&config.service);
     let name = |s: &str| -> Result<ServiceName, ServeError> {
         s.try_into()
@@ -606,7 +587,6 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         wake_clients_service,
         doorbells: DoorbellNames::new(&iox, &config.service),
         ringer: Ringer::new().map_err(|e| ServeError::Ipc(format!("creating the ringer: {e}")))?,
-        last_cleanup: Instant::now(),
         request_gap: Duration::MAX,
         last_request: Instant::now(),
         cleanup_interval: config.cleanup_interval,
@@ -631,8 +611,8 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         }
     };
     stop.store(true, Ordering::Relaxed);
-    if let Some(w) = watcher {
-        let _ = w.join();
+    for thread in [watcher, cleaner].into_iter().flatten() {
+        let _ = thread.join();
     }
     if let Some(m) = metrics {
         let _ = m.thread.join();
@@ -682,7 +662,7 @@ fn spin_loop(
         }
         n = n.wrapping_add(1);
         if n.is_multiple_of(SPIN_CHECK_EVERY) && last_tick.elapsed() >= TICK {
-            s.housekeeping(node);
+            s.housekeeping();
             // node.wait returns an error once SIGINT/SIGTERM arrived
             if stop.load(Ordering::Relaxed) || node.wait(Duration::ZERO).is_err() {
                 return Ok(());
@@ -797,7 +777,7 @@ fn wait_loop(
                     }
                 } else if id.has_event_from(&tick) {
                     s.serve_all();
-                    s.housekeeping(node);
+                    s.housekeeping();
                     if bell.is_none() {
                         bound = bind_doorbell(addr).ok();
                         if bound.is_some() {
