@@ -112,6 +112,28 @@ fn not_alive_nodes(rig: &Rig) -> Vec<String> {
     out
 }
 
+/// The least count of the domain's files in /dev/shm over [`SHM_LOOK`], and on while it is
+/// above `first` (the count after the first restart), up to [`SHM_SETTLE`]. A client that has
+/// not yet let go of its connection to the killed server holds that connection's two files for
+/// a moment (two more files right after a restart, gone 100 ms later); a leak holds them for
+/// good and shows as a least count above `first`.
+fn settled_shm_files(domain: &str, first: Option<usize>) -> usize {
+    let start = Instant::now();
+    let mut least = shm_files(domain);
+    while start.elapsed() < SHM_LOOK
+        || (first.is_some_and(|f| least > f) && start.elapsed() < SHM_SETTLE)
+    {
+        std::thread::sleep(Duration::from_millis(20));
+        least = least.min(shm_files(domain));
+    }
+    least
+}
+
+/// How long [`settled_shm_files`] always looks.
+const SHM_LOOK: Duration = Duration::from_millis(300);
+/// How long it waits for transient files to go (that long only when they do not).
+const SHM_SETTLE: Duration = Duration::from_secs(3);
+
 fn status_version(c: &mut PolicyClient) -> Option<u64> {
     c.status().ok().map(|s| s.model_version)
 }
@@ -246,7 +268,10 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
         let up = time_until(srpo_tests::HANG, || prober.status().is_ok());
         let ms = up.map_or(f64::INFINITY, |_| spawned.elapsed().as_secs_f64() * 1e3);
         r.recovery_ms.push(ms);
-        r.shm_files_after_restart.push(shm_files(&rig.env.domain));
+        r.shm_files_after_restart.push(settled_shm_files(
+            &rig.env.domain,
+            r.shm_files_after_restart.first().copied(),
+        ));
         r.server_restarts += 1;
     }
     let mut sorted = r.recovery_ms.clone();
