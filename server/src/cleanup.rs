@@ -14,11 +14,10 @@ use iceoryx2::identifiers::UniqueNodeId as NodeId;
 use iceoryx2::node::{NodeCleanupFailure, NodeState, NodeView};
 use iceoryx2::prelude::*;
 
-/// How often the thread looks at the stop flag while it waits for the next cleanup.
-const STOP_CHECK: Duration = Duration::from_millis(20);
-
-/// Starts the thread: a cleanup every `every` until `stop` is set. `None` (logged) if the
-/// thread cannot be started; the server then serves without reclaiming dead clients' slots.
+/// Starts the thread: a cleanup every `every` until `stop` is set and the thread unparked
+/// (it sleeps parked, so an idle server is not woken more often than it cleans). `None`
+/// (logged) if the thread cannot be started; the server then serves without reclaiming dead
+/// clients' slots.
 pub fn spawn(
     config: iceoryx2::config::Config,
     every: Duration,
@@ -41,7 +40,7 @@ fn run(config: &iceoryx2::config::Config, every: Duration, stop: &AtomicBool) {
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         if now < next {
-            std::thread::sleep((next - now).min(STOP_CHECK));
+            std::thread::park_timeout(next - now);
             continue;
         }
         next = now + every;

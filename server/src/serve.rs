@@ -611,6 +611,9 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         }
     };
     stop.store(true, Ordering::Relaxed);
+    if let Some(c) = &cleaner {
+        c.thread().unpark();
+    }
     for thread in [watcher, cleaner].into_iter().flatten() {
         let _ = thread.join();
     }
