@@ -52,7 +52,7 @@ use srpo_wire::{
 /// cores). Writes report.md, report.json and the plots into --out. With --eval it also runs
 /// episodes with every policy kind and reports the return next to the latency (quality.json).
 #[derive(Debug, Parser)]
-#[command(name = "srpo-bench", version, about, long_about)]
+#[command(name = "srpo-bench", version, long_about)]
 struct Cli {
     /// A trained model file (needs the behaviour model and critic for the sampler rows);
     /// default: the built-in random model of HalfCheetah dims.

@@ -26,7 +26,7 @@ use srpo_train::stages::policy::PolicyStage;
 
 /// FMA peak, training GEMMs and training steps, each as a share of the peak.
 #[derive(Debug, Parser)]
-#[command(name = "srpo-kernels", version, about)]
+#[command(name = "srpo-kernels", version)]
 struct Cli {
     /// Thread counts to measure (the rayon pool's size for GEMMs and steps).
     #[arg(long, value_delimiter = ',', default_values_t = [1, 2])]

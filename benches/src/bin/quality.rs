@@ -51,7 +51,7 @@ const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
 /// return_std, normalized_score, train_s, latency_p50_us) and OUT/quality.png (one bar per
 /// policy, error bars over seeds).
 #[derive(Debug, Parser)]
-#[command(name = "srpo-quality", version, about, long_about)]
+#[command(name = "srpo-quality", version, long_about)]
 struct Cli {
     /// Dataset in D4RL layout (.npz, .hdf5), as srpo-train reads it.
     #[arg(long, required_unless_present = "builtin", conflicts_with = "builtin")]

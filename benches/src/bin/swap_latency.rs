@@ -17,7 +17,7 @@ use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 
 /// Rename-to-first-answer latency of hot reload, over N swaps.
 #[derive(Debug, Parser)]
-#[command(name = "srpo-swap-latency", version, about)]
+#[command(name = "srpo-swap-latency", version)]
 struct Cli {
     /// Versions to write (at least 1).
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]

@@ -15,7 +15,7 @@ use srpo_client::{ActionSubscriber, ClientError, ClientOptions, Status, WaitMode
 
 /// Subscribe to the actions an srpo-server running with --mode stream publishes.
 #[derive(Debug, Parser)]
-#[command(name = "srpo-driver", version, about, long_about)]
+#[command(name = "srpo-driver", version, long_about)]
 struct Args {
     /// The server's action topic.
     #[arg(long, default_value = "srpo/policy/actions")]

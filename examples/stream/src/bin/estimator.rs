@@ -15,7 +15,7 @@ use srpo_client::{ClientOptions, ObservationPublisher, WaitMode};
 /// The observations are a smooth synthetic state (each coordinate a sine of its own
 /// frequency), standing in for what a real estimator would fuse from sensors.
 #[derive(Debug, Parser)]
-#[command(name = "srpo-estimator", version, about, long_about)]
+#[command(name = "srpo-estimator", version, long_about)]
 struct Args {
     /// The server's observation topic.
     #[arg(long, default_value = "srpo/policy/obs")]

@@ -25,7 +25,7 @@ use srpo_client::WaitMode;
 /// lost answer, a torn model file served, memory or descriptors growing). The binaries it
 /// starts (srpo-server, check_client, srpo-train) are built in this binary's profile if needed.
 #[derive(Debug, Parser)]
-#[command(name = "srpo-torture", version, about, long_about)]
+#[command(name = "srpo-torture", version, long_about)]
 struct Args {
     #[command(subcommand)]
     scenario: Scenario,
