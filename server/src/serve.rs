@@ -766,10 +766,13 @@ fn wait_loop(
                     s.serve_control();
                     // while requests come back to back, stay awake briefly to catch the next
                     // one without a wake-up; a fixed-rate loop (gaps well above the window)
-                    // gets none, since polling there only delays the woken client
-                    let mut last = Instant::now();
+                    // gets none, since polling there only delays the woken client. At most a
+                    // TICK in all, as in spin mode: under unbroken load it would never close,
+                    // and status, control and housekeeping wait for the waitset (the clients'
+                    // rings stay queued on the doorbell meanwhile, so none is lost)
+                    let (mut last, entered) = (Instant::now(), Instant::now());
                     let back_to_back = s.request_gap < spin * BACK_TO_BACK_FACTOR;
-                    while back_to_back && last.elapsed() < spin {
+                    while back_to_back && last.elapsed() < spin && entered.elapsed() < TICK {
                         if s.serve_all() > 0 {
                             last = Instant::now();
                         } else {
