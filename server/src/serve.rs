@@ -770,7 +770,8 @@ fn wait_loop(
                     // TICK in all, as in spin mode: under unbroken load it would never close,
                     // and status, control and housekeeping wait for the waitset (the clients'
                     // rings stay queued on the doorbell meanwhile, so none is lost)
-                    let (mut last, entered) = (Instant::now(), Instant::now());
+                    let entered = Instant::now();
+                    let mut last = entered;
                     let back_to_back = s.request_gap < spin * BACK_TO_BACK_FACTOR;
                     while back_to_back && last.elapsed() < spin && entered.elapsed() < TICK {
                         if s.serve_all() > 0 {
