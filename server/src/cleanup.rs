@@ -14,28 +14,35 @@ use iceoryx2::identifiers::UniqueNodeId as NodeId;
 use iceoryx2::node::{NodeCleanupFailure, NodeState, NodeView};
 use iceoryx2::prelude::*;
 
-/// Starts the thread: a cleanup every `every` until `stop` is set and the thread unparked
-/// (it sleeps parked, so an idle server is not woken more often than it cleans). `None`
-/// (logged) if the thread cannot be started; the server then serves without reclaiming dead
-/// clients' slots.
-pub fn spawn(
+/// Cleans up once on the caller's thread (a killed predecessor still holds its port slots:
+/// call this before opening services), then starts the thread: a cleanup every `every` until
+/// `stop` is set and the thread unparked (it sleeps parked, so an idle server is not woken
+/// more often than it cleans). `None` (logged) if the thread cannot be started; the server
+/// then serves without reclaiming dead clients' slots.
+pub fn start(
     config: iceoryx2::config::Config,
     every: Duration,
     stop: Arc<AtomicBool>,
 ) -> Option<JoinHandle<()>> {
+    let known = clean(&config, &HashSet::new());
     std::thread::Builder::new()
         .name("srpo-cleanup".into())
-        .spawn(move || run(&config, every, &stop))
+        .spawn(move || run(&config, every, &stop, known))
         .map_err(|e| {
             tracing::error!(error = %e, "could not start the dead-client cleanup; dead clients keep their slots");
         })
         .ok()
 }
 
-fn run(config: &iceoryx2::config::Config, every: Duration, stop: &AtomicBool) {
-    // nodes already reported dead: one that died inside another's cleanup stays listed as
-    // dead however often it is cleaned (docs/RELIABILITY.md), so only a new one is news
-    let mut known: HashSet<NodeId> = HashSet::new();
+/// The thread's loop; `known` are the nodes already reported dead: one that died inside
+/// another's cleanup stays listed as dead however often it is cleaned (docs/RELIABILITY.md),
+/// so only a new one is news.
+fn run(
+    config: &iceoryx2::config::Config,
+    every: Duration,
+    stop: &AtomicBool,
+    mut known: HashSet<NodeId>,
+) {
     let mut next = Instant::now() + every;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();

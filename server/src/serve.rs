@@ -477,16 +477,9 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .config(&iox)
         .create::<ipc::Service>()
         .map_err(ipc("creating the node"))?;
-    // a killed predecessor still holds its port slots: free them before opening ours
-    let cleaned = node.try_cleanup_dead_nodes();
-    if cleaned.cleanups > 0 {
-        tracing::info!(
-            cleaned = cleaned.cleanups,
-            "removed the resources of dead processes"
-        );
-    }
+    // before opening our services: a killed predecessor's slots come back first
     let cleaner =
-        crate::cleanup::spawn(node.config().clone(), config.cleanup_interval, stop.clone());
+        crate::cleanup::start(node.config().clone(), config.cleanup_interval, stop.clone());
     let names = ServiceNames::new(&config.service);
     let name = |s: &str| -> Result<ServiceName, ServeError> {
         s.try_into()
