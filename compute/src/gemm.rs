@@ -8,6 +8,8 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use crate::Kernel;
+
 /// A column-major matrix operand, used as stored or transposed (no copy: only the strides
 /// change).
 #[derive(Debug, Clone, Copy)]
@@ -58,6 +60,7 @@ impl<'a> Operand<'a> {
     }
 
     /// Element `(i, j)` of the operand as the product sees it.
+    #[cfg(test)]
     fn at(&self, i: usize, j: usize) -> f32 {
         let (rs, cs) = self.strides();
         self.data[i * rs + j * cs]
@@ -155,26 +158,114 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     }
 }
 
-/// `gemm` for m == 1 or k == 1 with explicit loops, no allocation.
+/// `gemm` for m == 1 or k == 1, on the CPU's widest kernel (the loops give the same bits on
+/// every kernel: each lane sums in the order the loop writes).
 fn thin_gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], m: usize) {
+    match Kernel::best() {
+        // SAFETY: `best` returns only kernels this CPU runs; the loops index safely.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { crate::simd::avx512::thin_gemm(alpha, a, b, beta, c, m) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2Fma => unsafe { crate::simd::avx2::thin_gemm(alpha, a, b, beta, c, m) },
+        _ => thin_loops(alpha, a, b, beta, c, m),
+    }
+}
+
+/// The thin loops compiled with a kernel's features (see `simd`).
+#[cfg(target_arch = "x86_64")]
+macro_rules! thin_kernel {
+    ($(#[$attr:meta])*) => {
+        /// # Safety
+        /// The CPU supports the module's features.
+        $(#[$attr])*
+        pub(crate) unsafe fn thin_gemm(
+            alpha: f32,
+            a: $crate::gemm::Operand,
+            b: $crate::gemm::Operand,
+            beta: f32,
+            c: &mut [f32],
+            m: usize,
+        ) {
+            $crate::gemm::thin_loops(alpha, a, b, beta, c, m);
+        }
+    };
+}
+#[cfg(target_arch = "x86_64")]
+pub(crate) use thin_kernel;
+
+/// Lanes of a thin dot product: independent partial sums, so the adds do not wait on each
+/// other (one running sum is bound by the add's latency, several times below the machine's
+/// rate), summed in a fixed order at the end.
+const DOT_LANES: usize = 32;
+/// Columns of the result a transposed one-row product accumulates at once (on the stack).
+const AXPY_COLS: usize = 64;
+
+/// `gemm` for m == 1 or k == 1 with loops that vectorise, no allocation (inlined into each
+/// kernel's build of `thin_gemm`). The scalar heads of Q and V are such products: a packed
+/// SIMD kernel would waste most of its tile on them.
+#[inline(always)]
+pub(crate) fn thin_loops(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], m: usize) {
     let (_, k) = a.dims();
     let n = c.len() / m;
     let scale = |v: f32| if beta == 0.0 { 0.0 } else { beta * v };
+    if k == 0 {
+        c.iter_mut().for_each(|v| *v = scale(*v));
+        return;
+    }
     if k == 1 {
-        // rank one: c[:, j] = beta c[:, j] + alpha a[:, 0] b[0, j]
-        for j in 0..n {
-            let bj = b.at(0, j);
-            for (i, cv) in c[j * m..(j + 1) * m].iter_mut().enumerate() {
-                *cv = scale(*cv) + alpha * a.at(i, 0) * bj;
+        // rank one: c[:, j] = beta c[:, j] + alpha a[:, 0] b[0, j]; op(a)'s one column and
+        // op(b)'s one row are contiguous whether stored so or transposed
+        for (cj, &bj) in c.chunks_exact_mut(m).zip(&b.data[..n]) {
+            for (cv, &ai) in cj.iter_mut().zip(&a.data[..m]) {
+                *cv = scale(*cv) + alpha * ai * bj;
             }
         }
         return;
     }
-    // m == 1: one dot product per column of op(b); a's single row is contiguous either way
-    for (j, cj) in c.iter_mut().enumerate().take(n) {
-        let dot: f32 = (0..k).map(|p| b.at(p, j) * a.data[p]).sum();
-        *cj = scale(*cj) + alpha * dot;
+    // m == 1: a's single row is contiguous either way
+    let row = &a.data[..k];
+    if b.transposed {
+        // op(b)'s rows are contiguous: c[j] sums a[p] · b[p, j] over p, a block of columns
+        // at a time
+        for (j0, cs) in (0..n).step_by(AXPY_COLS).zip(c.chunks_mut(AXPY_COLS)) {
+            let mut acc = [0.0f32; AXPY_COLS];
+            let acc = &mut acc[..cs.len()];
+            for (p, &ap) in row.iter().enumerate() {
+                let bp = &b.data[p * n + j0..][..acc.len()];
+                for (s, &v) in acc.iter_mut().zip(bp) {
+                    *s += v * ap;
+                }
+            }
+            for (cv, &s) in cs.iter_mut().zip(acc.iter()) {
+                *cv = scale(*cv) + alpha * s;
+            }
+        }
+    } else {
+        // op(b)'s columns are contiguous: one dot product per column
+        for (cv, col) in c.iter_mut().zip(b.data.chunks_exact(k)) {
+            *cv = scale(*cv) + alpha * dot(row, col);
+        }
     }
+}
+
+/// `x · y` over [`DOT_LANES`] partial sums (equal lengths).
+#[inline(always)]
+fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let mut acc = [0.0f32; DOT_LANES];
+    let (xs, ys) = (x.chunks_exact(DOT_LANES), y.chunks_exact(DOT_LANES));
+    let tail: f32 = xs
+        .remainder()
+        .iter()
+        .zip(ys.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (xc, yc) in xs.zip(ys) {
+        for ((s, &a), &b) in acc.iter_mut().zip(xc).zip(yc) {
+            *s += a * b;
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 #[cfg(test)]
@@ -194,6 +285,9 @@ mod tests {
             (1, 40, 33),
             (37, 1, 20),
             (1, 1, 5),
+            // one-row products: a tail of the dot's lanes, of the transposed path's blocks
+            (1, 300, 130),
+            (1, 0, 7),
             (512, 256, 260),
             // deep, tall and wide enough for several of the packed blocks
             (300, 600, 50),
@@ -225,6 +319,38 @@ mod tests {
                             "{m}x{k}x{n} {ta}{tb}: {err}"
                         );
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn thin_products_give_the_same_bits_on_every_kernel() {
+        for (m, k, n) in [(1, 300, 130), (1, 2048, 70), (45, 1, 33)] {
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
+                let a = Operand::seen_as(&ad, (m, k), ta);
+                let b = Operand::seen_as(&bd, (k, n), tb);
+                let run = |kernel: Kernel| {
+                    let mut c = fill(m * n, 0.3);
+                    match kernel {
+                        // SAFETY: only kernels the CPU runs are called (filtered below).
+                        #[cfg(target_arch = "x86_64")]
+                        Kernel::Avx512 => unsafe {
+                            crate::simd::avx512::thin_gemm(0.5, a, b, 2.0, &mut c, m)
+                        },
+                        // SAFETY: as above.
+                        #[cfg(target_arch = "x86_64")]
+                        Kernel::Avx2Fma => unsafe {
+                            crate::simd::avx2::thin_gemm(0.5, a, b, 2.0, &mut c, m)
+                        },
+                        _ => thin_loops(0.5, a, b, 2.0, &mut c, m),
+                    }
+                    c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                let portable = run(Kernel::Portable);
+                for kernel in Kernel::available() {
+                    assert_eq!(portable, run(kernel), "{m}x{k}x{n} {ta}{tb} on {kernel}");
                 }
             }
         }

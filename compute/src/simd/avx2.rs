@@ -18,3 +18,4 @@ crate::matvec::matvec_kernel!(#[target_feature(enable = "avx2,fma")]);
 crate::panel::panel_kernel!(6; [1, 2, 3, 4, 5]; #[target_feature(enable = "avx2,fma")]);
 crate::peak::peak_kernel!(#[target_feature(enable = "avx2,fma")]);
 crate::elementwise::elementwise_kernel!(#[target_feature(enable = "avx2,fma")]);
+crate::gemm::thin_kernel!(#[target_feature(enable = "avx2,fma")]);

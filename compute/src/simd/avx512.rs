@@ -18,3 +18,4 @@ crate::matvec::matvec_kernel!(#[target_feature(enable = "avx512f")]);
 crate::panel::panel_kernel!(12; [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]; #[target_feature(enable = "avx512f")]);
 crate::peak::peak_kernel!(#[target_feature(enable = "avx512f")]);
 crate::elementwise::elementwise_kernel!(#[target_feature(enable = "avx512f")]);
+crate::gemm::thin_kernel!(#[target_feature(enable = "avx512f")]);
