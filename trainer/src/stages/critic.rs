@@ -6,7 +6,7 @@ use srpo_model_format::CriticSpec;
 use srpo_nn::nets::{IqlCritic, Mlp};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
-use srpo_nn::tensor::{Mat, vstack};
+use srpo_nn::tensor::{BLOCK_COLS, Mat, vstack};
 
 use super::Batch;
 
@@ -52,8 +52,14 @@ pub fn v_loss(critic: &mut IqlCritic, s: &Mat, a: &Mat, tau: f32) -> f32 {
 
 /// Expectile regression of `v(s)` on `target`; accumulates `v`'s gradients, returns the loss.
 fn expectile_grad(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32) -> f32 {
+    (expectile_sum(v, s, target, tau, s.ncols()) / s.ncols() as f64) as f32
+}
+
+/// The part of a batch of `batch` samples that `s` holds: accumulates its share of the mean
+/// expectile loss's gradient into `v`, returns the loss summed over `s` (not averaged).
+fn expectile_sum(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32, batch: usize) -> f64 {
     let tape = v.forward_tape(s.clone());
-    let b = s.ncols() as f32;
+    let b = batch as f32;
     let mut loss = 0.0f64;
     let grad = Mat::from_fn(1, s.ncols(), |_, j| {
         let u = target[(0, j)] - tape.output[(0, j)];
@@ -63,7 +69,24 @@ fn expectile_grad(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32) -> f32 {
         -2.0 * w * u / b
     });
     v.backward(&tape, &grad, false);
-    (loss / f64::from(b)) as f32
+    loss
+}
+
+/// Where the step cuts a batch of `n` in two for V: V is one of the step's three networks, so
+/// V's work in two halves beside each Q keeps both threads busy (three whole networks on two
+/// threads leave one idle a third of the time). A multiple of the per-sample blocks, so each
+/// half's bias sums are the whole batch's blocks; `n` when too small to cut.
+fn v_cut(n: usize) -> usize {
+    let cut = (n / 2).next_multiple_of(BLOCK_COLS);
+    if cut < n { cut } else { n }
+}
+
+/// Columns `[0, cut)` and `[cut, n)` of `m`.
+fn split_cols(m: &Mat, cut: usize) -> (Mat, Mat) {
+    (
+        m.columns(0, cut).into_owned(),
+        m.columns(cut, m.ncols() - cut).into_owned(),
+    )
 }
 
 /// The targets r + (1 − d) γ v_next.
@@ -92,6 +115,52 @@ fn mse_grad(q: &mut Mlp, input: &Mat, y: &Mat) -> f32 {
     // d/dq of ½ · mean(diff²)
     q.backward(&tape, &(diff / b), false);
     mse as f32
+}
+
+/// Accumulates V's and both Q heads' gradients for one IQL step (V's on the expectile of the
+/// target heads' min, Q's on targets from V(s') as it is), returns the losses.
+fn accumulate_grads(critic: &mut IqlCritic, batch: &Batch, c: IqlConfig) -> IqlLosses {
+    let input = vstack(&[&batch.a, &batch.s]);
+    let n = batch.s.ncols();
+    let cut = v_cut(n);
+    let IqlCritic { q, q_target, v, .. } = critic;
+    // each thread: one target Q and half of V(s')
+    let (next_a, next_b) = split_cols(&batch.s_next, cut);
+    let ((q1_bar, v_next_a), (q2_bar, v_next_b)) = rayon::join(
+        || rayon::join(|| q_target.q1.forward(&input), || v.forward(&next_a)),
+        || rayon::join(|| q_target.q2.forward(&input), || v.forward(&next_b)),
+    );
+    let q_bar = q1_bar.zip_map(&q2_bar, f32::min);
+    let v_next = Mat::from_iterator(1, n, v_next_a.iter().chain(v_next_b.iter()).copied());
+    let y = q_targets(&batch.r, &batch.d, &v_next, c.discount);
+    // each thread: one Q and V's gradient on half of the batch (the second half into a
+    // copy of V, added after)
+    let (s_a, s_b) = split_cols(&batch.s, cut);
+    let (bar_a, bar_b) = split_cols(&q_bar, cut);
+    let mut v_b = v.clone();
+    v_b.params_mut().into_iter().for_each(|p| p.grad.fill(0.0));
+    let ((l1, sum_a), (l2, sum_b)) = rayon::join(
+        || {
+            rayon::join(
+                || mse_grad(&mut q.q1, &input, &y),
+                || expectile_sum(v, &s_a, &bar_a, c.tau, n),
+            )
+        },
+        || {
+            rayon::join(
+                || mse_grad(&mut q.q2, &input, &y),
+                || expectile_sum(&mut v_b, &s_b, &bar_b, c.tau, n),
+            )
+        },
+    );
+    for (p, half) in v.params_mut().into_iter().zip(v_b.params()) {
+        p.grad += &half.grad;
+    }
+    let v_loss = ((sum_a + sum_b) / n as f64) as f32;
+    IqlLosses {
+        v_loss,
+        q_loss: (l1 + l2) / 2.0,
+    }
 }
 
 /// The critic being trained and its two optimisers.
@@ -134,31 +203,73 @@ impl CriticStage {
     /// as they were at the start of the step, so they are computed side by side.
     pub fn step(&mut self, batch: &Batch) -> IqlLosses {
         let c = self.config;
-        let input = vstack(&[&batch.a, &batch.s]);
-        let (v_next, q_bar) = rayon::join(
-            || self.critic.v.forward(&batch.s_next),
-            || self.critic.q_target.min(&input),
-        );
-        let y = q_targets(&batch.r, &batch.d, &v_next, c.discount);
+        let losses = accumulate_grads(&mut self.critic, batch, c);
         let IqlCritic { q, v, .. } = &mut self.critic;
-        let (v_loss, (l1, l2)) = rayon::join(
-            || expectile_grad(v, &batch.s, &q_bar, c.tau),
-            || {
-                rayon::join(
-                    || mse_grad(&mut q.q1, &input, &y),
-                    || mse_grad(&mut q.q2, &input, &y),
-                )
-            },
-        );
         let (opt_v, opt_q) = (&mut self.opt_v, &mut self.opt_q);
         rayon::join(
             || opt_v.step(v.params_mut(), c.lr),
             || opt_q.step(q.params_mut(), c.lr),
         );
         self.critic.update_target(c.target_rate);
-        IqlLosses {
-            v_loss,
-            q_loss: (l1 + l2) / 2.0,
+        losses
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The step's gradients (V in two halves beside each Q) against upstream's order written
+    /// out on the whole batch: same losses, same gradients, to f32 rounding.
+    #[test]
+    fn gradients_on_halves_equal_the_whole_batch_gradients() {
+        let spec = CriticSpec {
+            hidden: 32,
+            layers: 2,
+        };
+        assert_eq!(v_cut(200), 128);
+        assert_eq!(v_cut(64), 64, "too small to cut");
+        // 200 samples: cut at 128, an uneven split; 10: not cut
+        for n in [200, 10] {
+            let mut rng = Rng::new(5);
+            let batch = Batch::random((3, 2), n, &mut rng);
+            let c = IqlConfig::default();
+            let mut got = IqlCritic::init(spec, 3, 2, &mut rng);
+            // the target starts as a copy of Q: make the heads differ so that the min matters
+            got.q_target.q2 = IqlCritic::init(spec, 3, 2, &mut rng).q.q2;
+            let mut want = got.clone();
+
+            let v_next = want.v.forward(&batch.s_next);
+            let v_loss = v_loss(&mut want, &batch.s, &batch.a, c.tau);
+            let y = q_targets(&batch.r, &batch.d, &v_next, c.discount);
+            let q_loss = q_loss(&mut want, &batch.s, &batch.a, &y);
+            let losses = accumulate_grads(&mut got, &batch, c);
+
+            let close = |x: f32, y: f32| (x - y).abs() <= 1e-5 * y.abs();
+            assert!(
+                close(losses.v_loss, v_loss),
+                "{n}: {} vs {v_loss}",
+                losses.v_loss
+            );
+            assert!(
+                close(losses.q_loss, q_loss),
+                "{n}: {} vs {q_loss}",
+                losses.q_loss
+            );
+            let grads = |c: &IqlCritic| {
+                let mut p = c.q.params();
+                p.extend(c.v.params());
+                p.iter().map(|p| p.grad.clone()).collect::<Vec<_>>()
+            };
+            for (i, (g, w)) in grads(&got).iter().zip(&grads(&want)).enumerate() {
+                assert!(w.norm() > 0.0, "{n}: tensor {i} has no gradient");
+                let err = (g - w).norm();
+                assert!(
+                    err <= 1e-5 * w.norm(),
+                    "{n}: tensor {i}: error {err} of {}",
+                    w.norm()
+                );
+            }
         }
     }
 }
