@@ -40,6 +40,9 @@ struct Cli {
     /// What to measure (the shares need `peak`).
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Section::Peak, Section::Gemm, Section::Steps])]
     sections: Vec<Section>,
+    /// The training stages the `steps` section times (one alone, for a profile of it).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Stage::Behaviour, Stage::Critic, Stage::Policy])]
+    stages: Vec<Stage>,
     /// One JSON object per figure on stdout instead of the text report (what
     /// `scripts/torch-side-by-side.sh` reads).
     #[arg(long)]
@@ -55,6 +58,17 @@ enum Section {
     Gemm,
     /// One step of each training stage.
     Steps,
+}
+
+/// A training stage of `srpo-train`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Stage {
+    /// The diffusion behaviour model (ε-matching).
+    Behaviour,
+    /// IQL's twin Q and V.
+    Critic,
+    /// SRPO's policy extraction.
+    Policy,
 }
 
 /// The trainer's allocator, so that steps pay what they pay in `srpo-train` (jemalloc keeps
@@ -199,19 +213,25 @@ fn main() -> Result<()> {
                         );
                     }
                 };
-                let mut stage = BehaviorStage::new(BehaviorSpec::default(), s, a, 3e-4, &mut rng);
-                report("behaviour", &mut || {
-                    stage.step(&data, &mut step_rng);
-                });
-                let mut stage = CriticStage::resume(critic.clone(), IqlConfig::default());
-                report("critic", &mut || {
-                    stage.step(&data);
-                });
-                let mut stage = PolicyStage::upstream(s, a, 0.05, &mut rng);
+                // every stage is built (the random streams stay the same whichever are timed)
+                let mut behaviour_stage =
+                    BehaviorStage::new(BehaviorSpec::default(), s, a, 3e-4, &mut rng);
+                let mut critic_stage = CriticStage::resume(critic.clone(), IqlConfig::default());
+                let mut policy_stage = PolicyStage::upstream(s, a, 0.05, &mut rng);
                 let mut policy_rng = rng.fork();
-                report("policy", &mut || {
-                    stage.step(&data.s, &data.a, &behavior, &critic, &mut policy_rng);
-                });
+                for stage in &cli.stages {
+                    match stage {
+                        Stage::Behaviour => report("behaviour", &mut || {
+                            behaviour_stage.step(&data, &mut step_rng);
+                        }),
+                        Stage::Critic => report("critic", &mut || {
+                            critic_stage.step(&data);
+                        }),
+                        Stage::Policy => report("policy", &mut || {
+                            policy_stage.step(&data.s, &data.a, &behavior, &critic, &mut policy_rng);
+                        }),
+                    }
+                }
             });
         }
     }
