@@ -95,6 +95,33 @@ pub fn add_row_sums(acc: &mut Mat, dy: &Mat) {
     }
 }
 
+/// Where a batch of `n` samples is cut in two to run one network's passes on both threads at
+/// once (when the step has an odd number of equal networks to run side by side): the half
+/// rounded up to whole [`BLOCK_COLS`] blocks, so each half's per-sample blocks are the whole
+/// batch's; `n` (no cut) when too small for two blocks.
+pub fn half_cut(n: usize) -> usize {
+    let cut = (n / 2).next_multiple_of(BLOCK_COLS);
+    if cut < n { cut } else { n }
+}
+
+/// Columns `[0, cut)` and `[cut, ncols)` of `m`.
+pub fn split_cols(m: &Mat, cut: usize) -> (Mat, Mat) {
+    (
+        m.columns(0, cut).into_owned(),
+        m.columns(cut, m.ncols() - cut).into_owned(),
+    )
+}
+
+/// `[a, b]`: the columns of `a`, then those of `b` (same rows).
+pub fn hcat(a: &Mat, b: &Mat) -> Mat {
+    assert_eq!(a.nrows(), b.nrows(), "hcat: row counts differ");
+    Mat::from_iterator(
+        a.nrows(),
+        a.ncols() + b.ncols(),
+        a.iter().chain(b.iter()).copied(),
+    )
+}
+
 /// Stacks matrices with the same number of columns on top of each other (feature concat).
 pub fn vstack(parts: &[&Mat]) -> Mat {
     let cols = parts.first().map_or(0, |p| p.ncols());

@@ -113,6 +113,21 @@ impl Mlp {
         g
     }
 
+    /// A copy with zero gradients: a second half of a batch accumulates into it on another
+    /// thread, then [`Mlp::absorb_grads`] adds them to this network's.
+    pub fn gradient_copy(&self) -> Mlp {
+        let mut copy = self.clone();
+        copy.params_mut().into_iter().for_each(|p| p.grad.fill(0.0));
+        copy
+    }
+
+    /// Adds `other`'s gradients (a [`Mlp::gradient_copy`] of this network) to this one's.
+    pub fn absorb_grads(&mut self, other: &Mlp) {
+        for (p, q) in self.params_mut().into_iter().zip(other.params()) {
+            p.grad += &q.grad;
+        }
+    }
+
     /// Every parameter, layer by layer, weight before bias.
     pub fn params_mut(&mut self) -> Vec<&mut Param> {
         self.layers

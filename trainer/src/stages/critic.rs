@@ -6,7 +6,7 @@ use srpo_model_format::CriticSpec;
 use srpo_nn::nets::{IqlCritic, Mlp};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
-use srpo_nn::tensor::{BLOCK_COLS, Mat, vstack};
+use srpo_nn::tensor::{Mat, half_cut, hcat, split_cols, vstack};
 
 use super::Batch;
 
@@ -72,23 +72,6 @@ fn expectile_sum(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32, batch: usize) -> 
     loss
 }
 
-/// Where the step cuts a batch of `n` in two for V: V is one of the step's three networks, so
-/// V's work in two halves beside each Q keeps both threads busy (three whole networks on two
-/// threads leave one idle a third of the time). A multiple of the per-sample blocks, so each
-/// half's bias sums are the whole batch's blocks; `n` when too small to cut.
-fn v_cut(n: usize) -> usize {
-    let cut = (n / 2).next_multiple_of(BLOCK_COLS);
-    if cut < n { cut } else { n }
-}
-
-/// Columns `[0, cut)` and `[cut, n)` of `m`.
-fn split_cols(m: &Mat, cut: usize) -> (Mat, Mat) {
-    (
-        m.columns(0, cut).into_owned(),
-        m.columns(cut, m.ncols() - cut).into_owned(),
-    )
-}
-
 /// The targets r + (1 − d) γ v_next.
 pub fn q_targets(r: &Mat, d: &Mat, v_next: &Mat, discount: f32) -> Mat {
     Mat::from_fn(1, r.ncols(), |_, j| {
@@ -122,7 +105,9 @@ fn mse_grad(q: &mut Mlp, input: &Mat, y: &Mat) -> f32 {
 fn accumulate_grads(critic: &mut IqlCritic, batch: &Batch, c: IqlConfig) -> IqlLosses {
     let input = vstack(&[&batch.a, &batch.s]);
     let n = batch.s.ncols();
-    let cut = v_cut(n);
+    // V is one of three networks: in two halves beside each Q, both threads carry one and a
+    // half networks (three whole ones leave one thread idle a third of the time)
+    let cut = half_cut(n);
     let IqlCritic { q, q_target, v, .. } = critic;
     // each thread: one target Q and half of V(s')
     let (next_a, next_b) = split_cols(&batch.s_next, cut);
@@ -131,14 +116,13 @@ fn accumulate_grads(critic: &mut IqlCritic, batch: &Batch, c: IqlConfig) -> IqlL
         || rayon::join(|| q_target.q2.forward(&input), || v.forward(&next_b)),
     );
     let q_bar = q1_bar.zip_map(&q2_bar, f32::min);
-    let v_next = Mat::from_iterator(1, n, v_next_a.iter().chain(v_next_b.iter()).copied());
+    let v_next = hcat(&v_next_a, &v_next_b);
     let y = q_targets(&batch.r, &batch.d, &v_next, c.discount);
     // each thread: one Q and V's gradient on half of the batch (the second half into a
     // copy of V, added after)
     let (s_a, s_b) = split_cols(&batch.s, cut);
     let (bar_a, bar_b) = split_cols(&q_bar, cut);
-    let mut v_b = v.clone();
-    v_b.params_mut().into_iter().for_each(|p| p.grad.fill(0.0));
+    let mut v_b = v.gradient_copy();
     let ((l1, sum_a), (l2, sum_b)) = rayon::join(
         || {
             rayon::join(
@@ -153,9 +137,7 @@ fn accumulate_grads(critic: &mut IqlCritic, batch: &Batch, c: IqlConfig) -> IqlL
             )
         },
     );
-    for (p, half) in v.params_mut().into_iter().zip(v_b.params()) {
-        p.grad += &half.grad;
-    }
+    v.absorb_grads(&v_b);
     let v_loss = ((sum_a + sum_b) / n as f64) as f32;
     IqlLosses {
         v_loss,
@@ -227,8 +209,8 @@ mod tests {
             hidden: 32,
             layers: 2,
         };
-        assert_eq!(v_cut(200), 128);
-        assert_eq!(v_cut(64), 64, "too small to cut");
+        assert_eq!(half_cut(200), 128);
+        assert_eq!(half_cut(64), 64, "too small to cut");
         // 200 samples: cut at 128, an uneven split; 10: not cut
         for n in [200, 10] {
             let mut rng = Rng::new(5);

@@ -11,7 +11,7 @@
 use srpo_nn::nets::{IqlCritic, Mlp, NoisePredictor, ScoreNet};
 use srpo_nn::optim::{Adam, Cosine};
 use srpo_nn::rng::Rng;
-use srpo_nn::tensor::{Mat, vstack};
+use srpo_nn::tensor::{Mat, half_cut, hcat, split_cols, vstack};
 use srpo_nn::vp::VpSchedule;
 
 use super::baselines::{AwrConfig, advantages, regression_grad};
@@ -222,10 +222,22 @@ pub fn srpo_grad(
     z: &Mat,
     cfg: &SrpoConfig,
 ) -> SrpoGrad {
-    let tape = policy.forward_tape(s.clone());
+    // the policy's own passes, before and after the two frozen networks run side by side,
+    // would leave one thread idle: they run on two halves of the batch at once (the second
+    // half's gradient into a copy, added after)
+    let cut = half_cut(s.ncols());
+    let (s_a, s_b) = split_cols(s, cut);
+    let mut second = policy.gradient_copy();
+    let (tape_a, tape_b) = rayon::join(|| policy.forward_tape(s_a), || second.forward_tape(s_b));
     let w = weights(cfg.weighting, t);
-    let out = action_grad(&tape.output, s, t, z, &w, behavior, critic, cfg);
-    policy.backward(&tape, &(&out.action_grad / s.ncols() as f32), false);
+    let a = hcat(&tape_a.output, &tape_b.output);
+    let out = action_grad(&a, s, t, z, &w, behavior, critic, cfg);
+    let (dy_a, dy_b) = split_cols(&(&out.action_grad / s.ncols() as f32), cut);
+    rayon::join(
+        || policy.backward(&tape_a, &dy_a, false),
+        || second.backward(&tape_b, &dy_b, false),
+    );
+    policy.absorb_grads(&second);
     out
 }
 
@@ -427,7 +439,56 @@ fn regression_step(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use srpo_model_format::CriticSpec;
+    use srpo_model_format::{Activation, CriticSpec};
+
+    /// The policy's passes on two halves of the batch against the whole batch's: same loss,
+    /// same gradients, to f32 rounding (200 samples: cut at 128; 10: not cut).
+    #[test]
+    fn srpo_gradients_on_halves_equal_the_whole_batch_gradients() {
+        let spec = CriticSpec {
+            hidden: 16,
+            layers: 2,
+        };
+        let cfg = SrpoConfig {
+            beta: 0.3,
+            weighting: Weighting::Vds,
+            baseline: false,
+            guidance_norm: GuidanceNorm::Batch,
+            twin: Twin::Mean,
+        };
+        for n in [200, 10] {
+            let mut rng = Rng::new(8);
+            let (s_dim, a_dim) = (3, 2);
+            let critic = IqlCritic::init(spec, s_dim, a_dim, &mut rng);
+            let mut got = Mlp::init(
+                &[s_dim, 16, a_dim],
+                Activation::Relu,
+                Activation::Tanh,
+                &mut rng,
+            );
+            let mut want = got.clone();
+            let mut s = Mat::zeros(s_dim, n);
+            let mut z = Mat::zeros(a_dim, n);
+            rng.fill_normal(s.as_mut_slice());
+            rng.fill_normal(z.as_mut_slice());
+            let t: Vec<f32> = (0..n).map(|_| rng.uniform() * 0.96 + 0.02).collect();
+            let g = srpo_grad(&mut got, &Silent, &critic, &s, &t, &z, &cfg);
+
+            let tape = want.forward_tape(s.clone());
+            let w = weights(cfg.weighting, &t);
+            let out = action_grad(&tape.output, &s, &t, &z, &w, &Silent, &critic, &cfg);
+            want.backward(&tape, &(&out.action_grad / n as f32), false);
+            assert!(
+                (g.loss - out.loss).abs() <= 1e-5 * out.loss.abs(),
+                "{n}: loss"
+            );
+            for (i, (p, q)) in got.params().iter().zip(want.params()).enumerate() {
+                assert!(q.grad.norm() > 0.0, "{n}: tensor {i} has no gradient");
+                let err = (&p.grad - &q.grad).norm();
+                assert!(err <= 1e-5 * q.grad.norm(), "{n}: tensor {i}: error {err}");
+            }
+        }
+    }
 
     /// ∇ₐ of the combined target heads against central differences of that combination.
     #[test]
