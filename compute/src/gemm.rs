@@ -81,8 +81,15 @@ pub fn macs_done() -> u64 {
 /// rayon pool.
 const PARALLEL_MACS: usize = 1 << 25;
 
-/// The column split's granularity: a multiple of every sgemm kernel's tile width.
-const SPLIT_COLS: usize = 64;
+/// The split's granularity (rows or columns of the result): a multiple of every sgemm
+/// kernel's tile sides and of matrixmultiply's row block, so each thread blocks its part as
+/// one thread blocks the whole.
+const SPLIT: usize = 64;
+
+/// How much more a strided value costs matrixmultiply's packing than a value of a contiguous
+/// run (a load and a store each against a run's vector copy; measured: `srpo-kernels
+/// --sections gemm`, docs/BENCHMARKS.md).
+const STRIDED_PACK: usize = 4;
 
 /// `c = alpha · op(a) · op(b) + beta · c` for `c` of `c_rows` rows, column-major.
 ///
@@ -114,14 +121,53 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     }
     let (rsa, csa) = a.strides();
     let (rsb, csb) = b.strides();
-    let chunks = if m * n * k >= PARALLEL_MACS && n >= 2 {
-        rayon::current_num_threads().min(n)
+    let threads = if m * n * k >= PARALLEL_MACS {
+        rayon::current_num_threads()
     } else {
         1
     };
+    // every thread packs all of the operand it shares and its part of the other: share the
+    // one that is cheaper to pack (matrixmultiply copies op(a) a tile of rows at a time and
+    // op(b) a tile of columns at a time, whole runs where those are contiguous, one value at
+    // a time where they are strided)
+    let pack_cost =
+        |len: usize, unit_stride: bool| len * if unit_stride { 1 } else { STRIDED_PACK };
+    if threads > 1 && m >= 2 * SPLIT && pack_cost(m, rsa == 1) > pack_cost(n, csb == 1) {
+        let rows_per = m.div_ceil(threads).next_multiple_of(SPLIT);
+        let base = RowBlocks(c.as_mut_ptr());
+        use rayon::prelude::*;
+        (0..m.div_ceil(rows_per)).into_par_iter().for_each(|i| {
+            let (r0, base) = (i * rows_per, base);
+            let rows = rows_per.min(m - r0);
+            // SAFETY: rows [r0, r0 + rows) of op(a) start at r0·rsa in `a` (m·k values, asserted
+            // above); `b` is whole; those rows of `c` (m × n, leading dimension m) start at
+            // r0. Each task writes only its own rows of `c`, disjoint from every other task's,
+            // and nothing else touches `c` until the tasks are done.
+            unsafe {
+                matrixmultiply::sgemm(
+                    rows,
+                    k,
+                    n,
+                    alpha,
+                    a.data.as_ptr().add(r0 * rsa),
+                    rsa as isize,
+                    csa as isize,
+                    b.data.as_ptr(),
+                    rsb as isize,
+                    csb as isize,
+                    beta,
+                    base.0.add(r0),
+                    1,
+                    m as isize,
+                );
+            }
+        });
+        return;
+    }
+    let chunks = threads.min(n);
     // whole multiples of the SIMD kernel's tile width, so that each thread's columns are tiled
     // as one thread tiles them: a partial tile sums in another order
-    let cols_per = n.div_ceil(chunks).next_multiple_of(SPLIT_COLS);
+    let cols_per = n.div_ceil(chunks).next_multiple_of(SPLIT);
     let run = |col0: usize, c_cols: &mut [f32]| {
         let cols = c_cols.len() / m;
         let b_off = col0 * csb;
@@ -157,6 +203,15 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
             .for_each(|(i, part)| run(i * cols_per, part));
     }
 }
+
+/// `c`'s first value, shared by the tasks that write its disjoint blocks of rows.
+#[derive(Clone, Copy)]
+struct RowBlocks(*mut f32);
+// SAFETY: the tasks holding it write disjoint rows of one matrix (see `gemm`), and the matrix
+// stays mutably borrowed by `gemm` until they are done.
+unsafe impl Send for RowBlocks {}
+// SAFETY: as above.
+unsafe impl Sync for RowBlocks {}
 
 /// `gemm` for m == 1 or k == 1, on the CPU's widest kernel (the loops give the same bits on
 /// every kernel: each lane sums in the order the loop writes).
@@ -358,22 +413,24 @@ mod tests {
 
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
-        // above PARALLEL_MACS, so the columns are split; 401 columns split unevenly
-        let (m, k, n) = (300, 300, 401);
-        let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
-        let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("pool");
-            let mut c = fill(m * n, 0.3);
-            let a = Operand::seen_as(&ad, (m, k), true);
-            let b = Operand::seen_as(&bd, (k, n), false);
-            pool.install(|| gemm(1.5, a, b, 0.5, &mut c, m));
-            c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        };
-        let one = run(1);
-        assert_eq!(one, run(2));
-        assert_eq!(one, run(3));
+        // above PARALLEL_MACS, so the product is split; 401 columns split unevenly; the
+        // second is split by rows (op(a) the dearer to pack), 700 rows unevenly
+        for (m, k, n, ta) in [(300, 300, 401, true), (700, 300, 170, false)] {
+            let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("pool");
+                let mut c = fill(m * n, 0.3);
+                let a = Operand::seen_as(&ad, (m, k), ta);
+                let b = Operand::seen_as(&bd, (k, n), false);
+                pool.install(|| gemm(1.5, a, b, 0.5, &mut c, m));
+                c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            };
+            let one = run(1);
+            assert_eq!(one, run(2), "{m}x{k}x{n}");
+            assert_eq!(one, run(3), "{m}x{k}x{n}");
+        }
     }
 }
