@@ -86,11 +86,6 @@ const PARALLEL_MACS: usize = 1 << 25;
 /// one thread blocks the whole.
 const SPLIT: usize = 64;
 
-/// How much more a strided value costs matrixmultiply's packing than a value of a contiguous
-/// run (a load and a store each against a run's vector copy; measured: `srpo-kernels
-/// --sections gemm`, docs/BENCHMARKS.md).
-const STRIDED_PACK: usize = 4;
-
 /// `c = alpha · op(a) · op(b) + beta · c` for `c` of `c_rows` rows, column-major.
 ///
 /// # Panics
@@ -127,12 +122,8 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
         1
     };
     // every thread packs all of the operand it shares and its part of the other: share the
-    // one that is cheaper to pack (matrixmultiply copies op(a) a tile of rows at a time and
-    // op(b) a tile of columns at a time, whole runs where those are contiguous, one value at
-    // a time where they are strided)
-    let pack_cost =
-        |len: usize, unit_stride: bool| len * if unit_stride { 1 } else { STRIDED_PACK };
-    if threads > 1 && m >= 2 * SPLIT && pack_cost(m, rsa == 1) > pack_cost(n, csb == 1) {
+    // smaller one (op(b) when m > n: split the rows of the result, not its columns)
+    if threads > 1 && m >= 2 * SPLIT && m > n {
         let rows_per = m.div_ceil(threads).next_multiple_of(SPLIT);
         let base = RowBlocks(c.as_mut_ptr());
         use rayon::prelude::*;
