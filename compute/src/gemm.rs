@@ -1,10 +1,11 @@
 //! The training GEMM: `c = alpha · op(a) · op(b) + beta · c` on column-major f32 matrices.
 //!
 //! Products go through matrixmultiply's run-time-dispatched SIMD sgemm (packing both operands,
-//! cache-blocked); large ones are split by columns of the result over the rayon pool, at
-//! whole multiples of the kernel's tile width, so each column is summed in the order one
-//! thread would sum it and results do not depend on the thread count.
-//! One-row and rank-one products (the scalar heads of Q and V) use plain loops instead.
+//! cache-blocked); large ones are split over the rayon pool by columns of the result, or by
+//! rows when it has more rows than columns, at whole multiples of the kernel's tiles, so each
+//! value is summed in the order one thread would sum it and results do not depend on the
+//! thread count. One-row and rank-one products (the scalar heads of Q and V) use vectorised
+//! loops instead, compiled per kernel.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -77,8 +78,8 @@ pub fn macs_done() -> u64 {
 
 /// Below this many multiply-adds (32M: the behaviour model's 1024-wide layers at batch ≥ 256)
 /// a product runs on the calling thread — smaller ones are parallelised a level up, by running
-/// independent networks at once; above it the columns of the result are split across the
-/// rayon pool.
+/// independent networks (or halves of a batch) at once; above it the result is split across
+/// the rayon pool.
 const PARALLEL_MACS: usize = 1 << 25;
 
 /// The split's granularity (rows or columns of the result): a multiple of every sgemm
