@@ -27,7 +27,9 @@ impl Dropout {
             .zip(col_blocks_mut(&mut mask))
             .zip(col_blocks_mut(&mut y))
             .enumerate()
-            .with_min_len(min_blocks(rows))
+            // a draw per value costs several times a plain pass's work: every block is worth a
+            // task (the mask is the same however the blocks are shared out)
+            .with_min_len(1)
             .for_each(|(i, ((xb, mb), yb))| {
                 let mut r = Rng::new(seed.wrapping_add(i as u64));
                 for ((m, y), x) in mb.iter_mut().zip(yb).zip(xb) {
