@@ -112,7 +112,7 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     // a one-row or rank-one product wastes most of a packed SIMD kernel's tile; plain loops
     // over contiguous columns are several times faster there
     if m == 1 || k == 1 {
-        thin_gemm(alpha, a, b, beta, c, m);
+        thin_gemm(Kernel::best(), alpha, a, b, beta, c, m);
         return;
     }
     let (rsa, csa) = a.strides();
@@ -123,93 +123,88 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
         1
     };
     // every thread packs all of the operand it shares and its part of the other: share the
-    // smaller one (op(b) when m > n: split the rows of the result, not its columns)
-    if threads > 1 && m >= 2 * SPLIT && m > n {
-        let rows_per = m.div_ceil(threads).next_multiple_of(SPLIT);
-        let base = RowBlocks(c.as_mut_ptr());
-        use rayon::prelude::*;
-        (0..m.div_ceil(rows_per)).into_par_iter().for_each(|i| {
-            let (r0, base) = (i * rows_per, base);
-            let rows = rows_per.min(m - r0);
-            // SAFETY: rows [r0, r0 + rows) of op(a) start at r0·rsa in `a` (m·k values, asserted
-            // above); `b` is whole; those rows of `c` (m × n, leading dimension m) start at
-            // r0. Each task writes only its own rows of `c`, disjoint from every other task's,
-            // and nothing else touches `c` until the tasks are done.
-            unsafe {
-                matrixmultiply::sgemm(
-                    rows,
-                    k,
-                    n,
-                    alpha,
-                    a.data.as_ptr().add(r0 * rsa),
-                    rsa as isize,
-                    csa as isize,
-                    b.data.as_ptr(),
-                    rsb as isize,
-                    csb as isize,
-                    beta,
-                    base.0.add(r0),
-                    1,
-                    m as isize,
-                );
-            }
-        });
-        return;
-    }
-    let chunks = threads.min(n);
-    // whole multiples of the SIMD kernel's tile width, so that each thread's columns are tiled
-    // as one thread tiles them: a partial tile sums in another order
-    let cols_per = n.div_ceil(chunks).next_multiple_of(SPLIT);
-    let run = |col0: usize, c_cols: &mut [f32]| {
-        let cols = c_cols.len() / m;
-        let b_off = col0 * csb;
-        // SAFETY: `a` holds m·k values addressed by (rsa, csa); `b[b_off..]` holds the
-        // k × cols block addressed by (rsb, csb) because col0 + cols <= n; `c_cols` is exactly
-        // m × cols column-major with leading dimension m (all asserted above). The slices do
-        // not alias (c is borrowed mutably and disjointly per chunk, a and b immutably).
+    // smaller one (op(b) when m > n: split the rows of the result, otherwise its columns), at
+    // whole multiples of the kernel's tiles, so each part is tiled as one thread tiles it (a
+    // partial tile sums in another order)
+    let part = |len: usize| len.div_ceil(threads).next_multiple_of(SPLIT).min(len);
+    let (rows_per, cols_per) = if threads > 1 && m > n {
+        (part(m), n)
+    } else {
+        (m, part(n))
+    };
+    let col_blocks = n.div_ceil(cols_per);
+    let blocks = m.div_ceil(rows_per) * col_blocks;
+    let base = SharedC(c.as_mut_ptr());
+    let block = |i: usize| {
+        let (r0, j0) = ((i / col_blocks) * rows_per, (i % col_blocks) * cols_per);
+        let (rows, cols) = (rows_per.min(m - r0), cols_per.min(n - j0));
+        // SAFETY: rows [r0, r0 + rows) of op(a) start at r0·rsa in `a` (m·k values) and
+        // columns [j0, j0 + cols) of op(b) at j0·csb in `b` (k·n values), all asserted above;
+        // that block of `c` (m × n, leading dimension m) starts at r0 + j0·m. The blocks tile
+        // `c` without overlap, so each task writes values no other task touches, and `c` stays
+        // mutably borrowed by this function until every task is done.
         unsafe {
             matrixmultiply::sgemm(
-                m,
+                rows,
                 k,
                 cols,
                 alpha,
-                a.data.as_ptr(),
+                a.data.as_ptr().add(r0 * rsa),
                 rsa as isize,
                 csa as isize,
-                b.data[b_off..].as_ptr(),
+                b.data.as_ptr().add(j0 * csb),
                 rsb as isize,
                 csb as isize,
                 beta,
-                c_cols.as_mut_ptr(),
+                base.at(r0 + j0 * m),
                 1,
                 m as isize,
             );
         }
     };
-    if chunks == 1 {
-        run(0, c);
+    if blocks == 1 {
+        block(0);
     } else {
         use rayon::prelude::*;
-        c.par_chunks_mut(cols_per * m)
-            .enumerate()
-            .for_each(|(i, part)| run(i * cols_per, part));
+        (0..blocks).into_par_iter().for_each(block);
     }
 }
 
-/// `c`'s first value, shared by the tasks that write its disjoint blocks of rows.
+/// `c`'s first value, shared by the tasks that write its disjoint blocks.
 #[derive(Clone, Copy)]
-struct RowBlocks(*mut f32);
-// SAFETY: the tasks holding it write disjoint rows of one matrix (see `gemm`), and the matrix
-// stays mutably borrowed by `gemm` until they are done.
-unsafe impl Send for RowBlocks {}
+struct SharedC(*mut f32);
+// SAFETY: the tasks holding it write disjoint blocks of one matrix (see `gemm`), and the
+// matrix stays mutably borrowed by `gemm` until they are done.
+unsafe impl Send for SharedC {}
 // SAFETY: as above.
-unsafe impl Sync for RowBlocks {}
+unsafe impl Sync for SharedC {}
 
-/// `gemm` for m == 1 or k == 1, on the CPU's widest kernel (the loops give the same bits on
+impl SharedC {
+    /// The value `offset` places after the first (a method, so that closures capture the
+    /// whole `SharedC`, which is `Sync`, not its raw pointer field, which is not).
+    ///
+    /// # Safety
+    /// `offset` is inside the matrix.
+    unsafe fn at(self, offset: usize) -> *mut f32 {
+        // SAFETY: the caller keeps `offset` inside the matrix.
+        unsafe { self.0.add(offset) }
+    }
+}
+
+/// `gemm` for m == 1 or k == 1 on `kernel`, one the CPU runs (the loops give the same bits on
 /// every kernel: each lane sums in the order the loop writes).
-fn thin_gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], m: usize) {
-    match Kernel::best() {
-        // SAFETY: `best` returns only kernels this CPU runs; the loops index safely.
+fn thin_gemm(
+    kernel: Kernel,
+    alpha: f32,
+    a: Operand,
+    b: Operand,
+    beta: f32,
+    c: &mut [f32],
+    m: usize,
+) {
+    assert!(kernel.is_available(), "gemm: {kernel} not on this CPU");
+    match kernel {
+        // SAFETY: the caller passes a kernel this CPU runs; the loops index safely.
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => unsafe { crate::simd::avx512::thin_gemm(alpha, a, b, beta, c, m) },
         // SAFETY: as above.
@@ -380,19 +375,7 @@ mod tests {
                 let b = Operand::seen_as(&bd, (k, n), tb);
                 let run = |kernel: Kernel| {
                     let mut c = fill(m * n, 0.3);
-                    match kernel {
-                        // SAFETY: only kernels the CPU runs are called (filtered below).
-                        #[cfg(target_arch = "x86_64")]
-                        Kernel::Avx512 => unsafe {
-                            crate::simd::avx512::thin_gemm(0.5, a, b, 2.0, &mut c, m)
-                        },
-                        // SAFETY: as above.
-                        #[cfg(target_arch = "x86_64")]
-                        Kernel::Avx2Fma => unsafe {
-                            crate::simd::avx2::thin_gemm(0.5, a, b, 2.0, &mut c, m)
-                        },
-                        _ => thin_loops(0.5, a, b, 2.0, &mut c, m),
-                    }
+                    thin_gemm(kernel, 0.5, a, b, 2.0, &mut c, m);
                     c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
                 };
                 let portable = run(Kernel::Portable);
