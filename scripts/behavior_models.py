@@ -17,7 +17,9 @@ FILE is a behaviour model: upstream's `behavior_ckpt.pth` or `srpo-train`'s stag
   actions, noised data actions, a policy's actions and uniform actions; prints each model's
   mean ‖g‖ and the mean cosine between models' g. Same t and z for every model.
 - `policies`: the ε-loss over t in [0.02, 0.3] of every behaviour model at every policy's
-  actions: a policy sits where a model's loss is low.
+  actions, after the same loss at the data's own actions (row `data`): a policy sits where a
+  model's loss is low, and below the data's row it is more typical of the behaviour than the
+  data's own actions are.
 Needs torch, numpy and safetensors.
 """
 import argparse
@@ -129,8 +131,7 @@ def main():
         else:
             pols = named(cli.policy_models, policy)
             print("policy", " ".join(nets))
-            for pname, pol in pols.items():
-                act = pol(s)
+            for pname, act in [("data", a)] + [(k, pol(s)) for k, pol in pols.items()]:
                 print(pname, " ".join(f"{eps_loss(net, s, act, 0.02, 0.3, cli.draws, 9):.4f}" for net in nets.values()), flush=True)
 
 

@@ -26,7 +26,7 @@ use crate::report::StageLog;
 use crate::stages::Batch;
 use crate::stages::behavior::BehaviorStage;
 use crate::stages::critic::{CriticStage, IqlConfig};
-use crate::stages::policy::{Objective, PolicyStage};
+use crate::stages::policy::{Objective, PolicyStage, data_eps_loss};
 
 /// Which stages a run trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -878,6 +878,14 @@ fn policy_stage(
         )
         .map_err(|e| stage_err(&path, e))?;
         file.take_adam(&path, "opt", &mut st.opt)?;
+    }
+    if cfg.objective == Objective::Srpo {
+        // its own stream: the training's draws are the same with or without it
+        let level = data_eps_loss(behavior, data, &mut stage_rng(cfg.seed, 4));
+        eprintln!(
+            "srpo-train: the behaviour model's ε-loss at the data's own actions is {level:.4}; \
+             the log's eps_loss is the same at the policy's (lower: more typical of the data)"
+        );
     }
     let writer = VersionWriter {
         out: &opts.out,

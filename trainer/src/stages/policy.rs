@@ -14,8 +14,10 @@ use srpo_nn::rng::Rng;
 use srpo_nn::tensor::{Mat, half_cut, hcat, split_cols, vstack};
 use srpo_nn::vp::VpSchedule;
 
+use super::Batch;
 use super::baselines::{AwrConfig, advantages, regression_grad};
 use super::behavior::diffuse;
+use crate::data::Dataset;
 
 /// The weight ω(t) of the score term (upstream `--WT`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -98,6 +100,9 @@ pub struct SrpoGrad {
     /// RMS of ∇ₐQ over the batch before any normalisation: how hard the critic pushes, in
     /// the units β multiplies (for logging).
     pub dq_rms: f32,
+    /// The behaviour model's ε-loss Σₐ(ε̂ − z)² at the actions (before the baseline): how
+    /// typical of the data they are ([`data_eps_loss`] is the data's own level).
+    pub eps_loss: f32,
 }
 
 /// What SRPO needs from a critic: ∇ₐQ(s, a) and the mean Q, per sample.
@@ -170,6 +175,7 @@ pub fn action_grad(
         || behavior.predict_noise(&a_t, t, s),
         || critic.dq_da(a, s, cfg.twin),
     );
+    let eps_loss = eps_error(&eps, z);
     if cfg.baseline {
         eps -= z;
     }
@@ -202,7 +208,59 @@ pub fn action_grad(
         action_grad: grad,
         q_mean,
         dq_rms: batch_ms.sqrt(),
+        eps_loss,
     }
+}
+
+/// Σₐ (ε̂ − z)² averaged over the batch: the denoising loss of a noise prediction.
+fn eps_error(eps: &Mat, z: &Mat) -> f32 {
+    let sum: f64 = eps
+        .iter()
+        .zip(z.iter())
+        .map(|(e, z)| f64::from(e - z).powi(2))
+        .sum();
+    (sum / eps.ncols().max(1) as f64) as f32
+}
+
+/// A policy step's diffusion times, t ~ U[0.02, 0.98) (upstream's range), and noise z for
+/// actions of `act_dim`.
+fn draw_noise(act_dim: usize, b: usize, rng: &mut Rng) -> (Vec<f32>, Mat) {
+    let t: Vec<f32> = (0..b).map(|_| rng.uniform() * 0.96 + 0.02).collect();
+    let mut z = Mat::zeros(act_dim, b);
+    rng.fill_normal(z.as_mut_slice());
+    (t, z)
+}
+
+/// Rows of the data [`data_eps_loss`] averages over (about 1.5 % standard error on a
+/// Gaussian behaviour; a second or so of behaviour-model passes).
+pub const DATA_ROWS: usize = 256 * 256;
+
+/// The behaviour model's ε-loss Σₐ(ε̂ − z)² at the data's own actions, on [`DATA_ROWS`]
+/// random rows with the policy stage's times and noise: the level the log's `eps_loss` (the
+/// same at the policy's actions) is read against.
+///
+/// Below it, the policy's actions are more typical of the behaviour than the data's own. For
+/// a Gaussian behaviour N(m, s² I) over A action dimensions and the exact denoiser, the
+/// ε-loss at m + d equals this level exactly when ‖d‖² = A·s² (as far from the mode as a
+/// typical data action), at every diffusion time. Holding the policy to this level with β
+/// as a dual variable was tried and left the data on both HalfCheetah files
+/// (docs/QUALITY.md): the critic's slope is not to be followed that far.
+pub fn data_eps_loss(
+    behavior: &(impl NoisePredictor + Sync),
+    data: &Dataset,
+    rng: &mut Rng,
+) -> f32 {
+    let vp = VpSchedule::default();
+    let chunk = 256;
+    let mut sum = 0.0f64;
+    for _ in 0..DATA_ROWS / chunk {
+        let idx: Vec<u32> = (0..chunk).map(|_| rng.below(data.len()) as u32).collect();
+        let batch = Batch::gather(data, &idx);
+        let (t, z) = draw_noise(data.act_dim, chunk, rng);
+        let eps = behavior.predict_noise(&diffuse(&vp, &batch.a, &t, &z), &t, &batch.s);
+        sum += f64::from(eps_error(&eps, &z));
+    }
+    (sum / (DATA_ROWS / chunk) as f64) as f32
 }
 
 /// The mean of the squares, summed in f64 (a batch's gradient has thousands of entries).
@@ -294,6 +352,9 @@ pub struct PolicyStep {
     pub q_mean: f32,
     /// SRPO only: the batch RMS of ∇ₐQ before normalisation ([`SrpoGrad::dq_rms`]).
     pub dq_rms: Option<f32>,
+    /// SRPO only: the behaviour model's ε-loss at the policy's actions
+    /// ([`SrpoGrad::eps_loss`]).
+    pub eps_loss: Option<f32>,
 }
 
 impl PolicyStep {
@@ -301,6 +362,7 @@ impl PolicyStep {
     pub fn values(&self) -> Vec<f32> {
         let mut v = vec![self.loss, self.q_mean];
         v.extend(self.dq_rms);
+        v.extend(self.eps_loss);
         v
     }
 }
@@ -374,7 +436,7 @@ impl PolicyStage {
     /// SRPO's steps carry `dq_rms`, the regressions' do not.
     pub fn columns(&self) -> &'static [&'static str] {
         match self.loss {
-            PolicyLoss::Srpo(_) => &["loss", "q_mean", "dq_rms"],
+            PolicyLoss::Srpo(_) => &["loss", "q_mean", "dq_rms", "eps_loss"],
             PolicyLoss::Bc | PolicyLoss::Awr(_) => &["loss", "q_mean"],
         }
     }
@@ -392,14 +454,14 @@ impl PolicyStage {
         let b = s.ncols();
         let out = match &self.loss {
             PolicyLoss::Srpo(cfg) => {
-                let t: Vec<f32> = (0..b).map(|_| rng.uniform() * 0.96 + 0.02).collect();
-                let mut z = Mat::zeros(self.policy.layers.last().map_or(0, |l| l.out_dim()), b);
-                rng.fill_normal(z.as_mut_slice());
+                let act_dim = self.policy.layers.last().map_or(0, |l| l.out_dim());
+                let (t, z) = draw_noise(act_dim, b, rng);
                 let g = srpo_grad(&mut self.policy, behavior, critic, s, &t, &z, cfg);
                 PolicyStep {
                     loss: g.loss,
                     q_mean: g.q_mean,
                     dq_rms: Some(g.dq_rms),
+                    eps_loss: Some(g.eps_loss),
                 }
             }
             PolicyLoss::Bc => regression_step(&mut self.policy, critic, s, a, None),
@@ -433,6 +495,7 @@ fn regression_step(
         loss,
         q_mean: (q_sum / s.ncols() as f64) as f32,
         dq_rms: None,
+        eps_loss: None,
     }
 }
 
@@ -440,9 +503,62 @@ fn regression_step(
 mod tests {
     use super::*;
     use srpo_model_format::{Activation, CriticSpec};
+    use srpo_nn::mixture::GaussianMixture;
 
-    /// The policy's passes on two halves of the batch against the whole batch's: same loss,
-    /// same gradients, to f32 rounding (200 samples: cut at 128; 10: not cut).
+    /// `n` actions of width 2 drawn from N(m, sd² I) at one state, as a dataset.
+    fn gaussian_data(m: [f32; 2], sd: f32, n: usize, rng: &mut Rng) -> Dataset {
+        let act = (0..2 * n).map(|i| m[i % 2] + sd * rng.normal()).collect();
+        Dataset {
+            name: "gaussian".into(),
+            obs_dim: 1,
+            act_dim: 2,
+            obs: vec![0.0; n],
+            act,
+            rew: vec![0.0; n],
+            next_obs: vec![0.0; n],
+            done: vec![0.0; n],
+            action_scale: 1.0,
+            reward_factor: 1.0,
+        }
+    }
+
+    /// The ε-loss of the exact denoiser at one fixed action, with the policy stage's draws.
+    fn eps_loss_at(mix: &GaussianMixture, a: [f32; 2], rng: &mut Rng) -> f32 {
+        let (vp, b, rounds) = (VpSchedule::default(), 256, 4 * DATA_ROWS / 256);
+        let at = Mat::from_fn(2, b, |i, _| a[i]);
+        let s = Mat::zeros(1, b);
+        let sum: f32 = (0..rounds)
+            .map(|_| {
+                let (t, z) = draw_noise(2, b, rng);
+                eps_error(&mix.predict_noise(&diffuse(&vp, &at, &t, &z), &t, &s), &z)
+            })
+            .sum();
+        sum / rounds as f32
+    }
+
+    /// The data's level on a Gaussian behaviour with its exact denoiser: the data's mean
+    /// ε-loss is the ε-loss at an action as far from the mode as a typical data action
+    /// (‖d‖² = A·sd², the doc's claim), above the mode's and below twice that distance.
+    #[test]
+    fn the_data_level_is_a_typical_data_actions_distance_from_a_gaussian_mode() {
+        let (m, sd) = ([0.3f32, -0.2], 0.15f32);
+        let data = gaussian_data(m, sd, 20_000, &mut Rng::new(3));
+        let mix = GaussianMixture {
+            means: vec![m.iter().map(|v| f64::from(*v)).collect()],
+            weights: vec![1.0],
+            std: f64::from(sd),
+        };
+        let level = data_eps_loss(&mix, &data, &mut Rng::new(4));
+        // offsets along (1, 1)/√2 of length k·√2·sd
+        let at = |k: f32| eps_loss_at(&mix, [m[0] + k * sd, m[1] + k * sd], &mut Rng::new(5));
+        let (mode, one, two) = (at(0.0), at(1.0), at(2.0));
+        assert!(
+            (one / level - 1.0).abs() < 0.04,
+            "data {level} against {one} at a typical distance"
+        );
+        assert!(mode < 0.9 * level && two > 1.1 * level, "{mode} {two}");
+    }
+
     #[test]
     fn srpo_gradients_on_halves_equal_the_whole_batch_gradients() {
         let spec = CriticSpec {
