@@ -21,7 +21,7 @@ pub struct StagePlan {
 pub enum Preset {
     /// Small networks, a few thousand steps: seconds to a minute, for tests and demos.
     Tiny,
-    /// The paper's networks, step counts cut to about 75 minutes on a quiet 2-core CPU.
+    /// The paper's networks, step counts cut to under an hour on a 2-core CPU (47 min measured).
     Small,
     /// The official code's networks, batch sizes and step counts (2M / 1.5M / 1M).
     Paper,

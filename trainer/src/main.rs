@@ -77,7 +77,8 @@ struct Cli {
     #[arg(long)]
     out: PathBuf,
     /// Step counts and sizes: tiny (seconds, small networks), small (the paper's networks,
-    /// about 75 minutes on 2 quiet cores), paper (the official 2M / 1.5M / 1M steps).
+    /// 47 minutes measured on 2 cores for halfcheetah-medium), paper (the official 2M / 1.5M
+    /// / 1M steps).
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     preset: Preset,
     /// Which stages to run.
