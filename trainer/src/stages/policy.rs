@@ -250,17 +250,22 @@ pub fn data_eps_loss(
     data: &Dataset,
     rng: &mut Rng,
 ) -> f32 {
-    let vp = VpSchedule::default();
     let chunk = 256;
     let mut sum = 0.0f64;
     for _ in 0..DATA_ROWS / chunk {
         let idx: Vec<u32> = (0..chunk).map(|_| rng.below(data.len()) as u32).collect();
         let batch = Batch::gather(data, &idx);
-        let (t, z) = draw_noise(data.act_dim, chunk, rng);
-        let eps = behavior.predict_noise(&diffuse(&vp, &batch.a, &t, &z), &t, &batch.s);
-        sum += f64::from(eps_error(&eps, &z));
+        sum += f64::from(eps_loss_at(behavior, &batch.a, &batch.s, rng));
     }
     (sum / (DATA_ROWS / chunk) as f64) as f32
+}
+
+/// The behaviour model's ε-loss at actions `a` for states `s`, with fresh times and noise
+/// drawn as a policy step draws them.
+fn eps_loss_at(behavior: &impl NoisePredictor, a: &Mat, s: &Mat, rng: &mut Rng) -> f32 {
+    let (t, z) = draw_noise(a.nrows(), a.ncols(), rng);
+    let a_t = diffuse(&VpSchedule::default(), a, &t, &z);
+    eps_error(&behavior.predict_noise(&a_t, &t, s), &z)
 }
 
 /// The mean of the squares, summed in f64 (a batch's gradient has thousands of entries).
@@ -523,16 +528,10 @@ mod tests {
     }
 
     /// The ε-loss of the exact denoiser at one fixed action, with the policy stage's draws.
-    fn eps_loss_at(mix: &GaussianMixture, a: [f32; 2], rng: &mut Rng) -> f32 {
-        let (vp, b, rounds) = (VpSchedule::default(), 256, 4 * DATA_ROWS / 256);
-        let at = Mat::from_fn(2, b, |i, _| a[i]);
-        let s = Mat::zeros(1, b);
-        let sum: f32 = (0..rounds)
-            .map(|_| {
-                let (t, z) = draw_noise(2, b, rng);
-                eps_error(&mix.predict_noise(&diffuse(&vp, &at, &t, &z), &t, &s), &z)
-            })
-            .sum();
+    fn eps_loss_fixed(mix: &GaussianMixture, a: [f32; 2], rng: &mut Rng) -> f32 {
+        let (b, rounds) = (256, 4 * DATA_ROWS / 256);
+        let (at, s) = (Mat::from_fn(2, b, |i, _| a[i]), Mat::zeros(1, b));
+        let sum: f32 = (0..rounds).map(|_| eps_loss_at(mix, &at, &s, rng)).sum();
         sum / rounds as f32
     }
 
@@ -550,7 +549,7 @@ mod tests {
         };
         let level = data_eps_loss(&mix, &data, &mut Rng::new(4));
         // offsets along (1, 1)/√2 of length k·√2·sd
-        let at = |k: f32| eps_loss_at(&mix, [m[0] + k * sd, m[1] + k * sd], &mut Rng::new(5));
+        let at = |k: f32| eps_loss_fixed(&mix, [m[0] + k * sd, m[1] + k * sd], &mut Rng::new(5));
         let (mode, one, two) = (at(0.0), at(1.0), at(2.0));
         assert!(
             (one / level - 1.0).abs() < 0.04,
