@@ -438,7 +438,7 @@ impl PolicyStage {
     }
 
     /// The names of [`PolicyStep::values`] for this objective (the training log's columns):
-    /// SRPO's steps carry `dq_rms`, the regressions' do not.
+    /// SRPO's steps carry `dq_rms` and `eps_loss`, the regressions' do not.
     pub fn columns(&self) -> &'static [&'static str] {
         match self.loss {
             PolicyLoss::Srpo(_) => &["loss", "q_mean", "dq_rms", "eps_loss"],
@@ -558,6 +558,8 @@ mod tests {
         assert!(mode < 0.9 * level && two > 1.1 * level, "{mode} {two}");
     }
 
+    /// The policy's passes on two halves of the batch against the whole batch's: same loss,
+    /// same gradients, to f32 rounding (200 samples: cut at 128; 10: not cut).
     #[test]
     fn srpo_gradients_on_halves_equal_the_whole_batch_gradients() {
         let spec = CriticSpec {
