@@ -7,6 +7,7 @@
 //! thread count. One-row and rank-one products (the scalar heads of Q and V) use vectorised
 //! loops instead, compiled per kernel.
 
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::Kernel;
@@ -82,6 +83,27 @@ pub fn macs_done() -> u64 {
 /// the rayon pool.
 const PARALLEL_MACS: usize = 1 << 25;
 
+thread_local! {
+    /// Set by [`on_this_thread`]: products stay on the calling thread whatever their size.
+    static ON_CALLER: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with every product it makes on the calling thread, however large. For a caller
+/// that already keeps every thread busy (halves of a batch side by side): splitting a product
+/// again would only queue its parts on the same busy thread, each packing the shared operand
+/// anew. The results are the same bits either way.
+pub fn on_this_thread<R>(f: impl FnOnce() -> R) -> R {
+    /// Restores the flag on the way out, a panic included.
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            ON_CALLER.set(self.0);
+        }
+    }
+    let _restore = Restore(ON_CALLER.replace(true));
+    f()
+}
+
 /// The split's granularity (rows or columns of the result): a multiple of every sgemm
 /// kernel's tile sides and of matrixmultiply's row block, so each thread blocks its part as
 /// one thread blocks the whole.
@@ -117,7 +139,7 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     }
     let (rsa, csa) = a.strides();
     let (rsb, csb) = b.strides();
-    let threads = if m * n * k >= PARALLEL_MACS {
+    let threads = if m * n * k >= PARALLEL_MACS && !ON_CALLER.get() {
         rayon::current_num_threads()
     } else {
         1
@@ -387,12 +409,25 @@ mod tests {
     }
 
     #[test]
+    fn the_calling_thread_rule_ends_with_its_closure_even_on_a_panic() {
+        assert!(on_this_thread(|| ON_CALLER.get()));
+        let caught = std::panic::catch_unwind(|| on_this_thread(|| panic!("inside")));
+        assert!(caught.is_err());
+        assert!(!ON_CALLER.get(), "the rule outlived its closure");
+        on_this_thread(|| {
+            on_this_thread(|| ());
+            assert!(ON_CALLER.get(), "a nested call ended the outer rule");
+        });
+        assert!(!ON_CALLER.get());
+    }
+
+    #[test]
     fn results_do_not_depend_on_the_thread_count() {
         // above PARALLEL_MACS, so the product is split; 401 columns split unevenly; the
         // second is split by rows (op(a) the dearer to pack), 700 rows unevenly
         for (m, k, n, ta) in [(300, 300, 401, true), (700, 300, 170, false)] {
             let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
-            let run = |threads: usize| {
+            let run = |threads: usize, caller: bool| {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
@@ -400,12 +435,20 @@ mod tests {
                 let mut c = fill(m * n, 0.3);
                 let a = Operand::seen_as(&ad, (m, k), ta);
                 let b = Operand::seen_as(&bd, (k, n), false);
-                pool.install(|| gemm(1.5, a, b, 0.5, &mut c, m));
+                let mut product = || gemm(1.5, a, b, 0.5, &mut c, m);
+                pool.install(|| {
+                    if caller {
+                        on_this_thread(product)
+                    } else {
+                        product()
+                    }
+                });
                 c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
             };
-            let one = run(1);
-            assert_eq!(one, run(2), "{m}x{k}x{n}");
-            assert_eq!(one, run(3), "{m}x{k}x{n}");
+            let one = run(1, false);
+            assert_eq!(one, run(2, false), "{m}x{k}x{n}");
+            assert_eq!(one, run(3, false), "{m}x{k}x{n}");
+            assert_eq!(one, run(3, true), "{m}x{k}x{n} on the calling thread");
         }
     }
 }

@@ -7,6 +7,7 @@
 
 use nalgebra::DVector;
 use rayon::prelude::*;
+pub use srpo_compute::gemm::on_this_thread;
 
 /// A dense f32 matrix, column-major (`srpo-infer`'s, shared with the frozen nets).
 pub use srpo_infer::Mat;

@@ -105,7 +105,7 @@ fn close_scalar(x: f32, y: f32, what: &str) {
 
 #[test]
 fn behaviour_model_forward_and_loss_match_pytorch() {
-    let mut f = load();
+    let f = load();
     let g = &f.g;
     let t = vec1(g, "inputs.t");
     let s = mat(g, "inputs.s");
@@ -132,12 +132,11 @@ fn behaviour_model_forward_and_loss_match_pytorch() {
     close(&eps, &mat(g, "eps_pred_eval"), "eps_pred_eval");
     // eval-mode loss for the fixed (t, z): x_t = α a + σ z inside
     let l = behavior::loss(
-        &mut f.behavior,
+        &f.behavior,
         &s,
         &mat(g, "inputs.a_data"),
         &t,
         &mat(g, "inputs.z"),
-        None,
     );
     close_scalar(l, scalar(g, "behavior_loss_eval_mode"), "behaviour loss");
     close_scalar(l, 1.927_347_2, "behaviour loss (spec reference)");

@@ -18,9 +18,15 @@ impl Dropout {
     /// Each block of samples draws from its own stream, seeded by one draw from `rng`, so the
     /// mask is the same whether the blocks run on one thread or several.
     pub fn forward_train(&self, x: &Mat, rng: &mut Rng) -> (Mat, Mat) {
+        self.forward_seeded(x, rng.next_u64(), 0)
+    }
+
+    /// [`Dropout::forward_train`] with its seed drawn already, for the columns of a batch that
+    /// start at block `first_block` (of [`crate::tensor::BLOCK_COLS`] samples): a part of a
+    /// batch gets the same mask columns as the whole batch.
+    pub fn forward_seeded(&self, x: &Mat, seed: u64, first_block: usize) -> (Mat, Mat) {
         let (rows, cols) = x.shape();
         let (p, keep) = (self.p, 1.0 / (1.0 - self.p));
-        let seed = rng.next_u64();
         let mut mask = Mat::zeros(rows, cols);
         let mut y = Mat::zeros(rows, cols);
         col_blocks(x)
@@ -31,7 +37,7 @@ impl Dropout {
             // task (the mask is the same however the blocks are shared out)
             .with_min_len(1)
             .for_each(|(i, ((xb, mb), yb))| {
-                let mut r = Rng::new(seed.wrapping_add(i as u64));
+                let mut r = Rng::new(seed.wrapping_add((first_block + i) as u64));
                 for ((m, y), x) in mb.iter_mut().zip(yb).zip(xb) {
                     *m = if r.uniform() < p { 0.0 } else { keep };
                     *y = x * *m;

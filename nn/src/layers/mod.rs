@@ -20,6 +20,8 @@ pub use fourier::GaussianFourier;
 pub use layer_norm::{LayerNorm, LayerNormCache};
 pub use linear::Linear;
 
+use rayon::prelude::*;
+
 use crate::tensor::Mat;
 
 /// A trainable tensor and its accumulated gradient (same shape).
@@ -42,4 +44,28 @@ impl Param {
     pub fn zero_grad(&mut self) {
         self.grad.fill(0.0);
     }
+}
+
+/// `into[i].grad += from[i].grad` for two networks' parameter lists in the same order (a
+/// second half of a batch's gradients, added to the first's); one task per tensor.
+pub fn add_grads(into: Vec<&mut Param>, from: Vec<&Param>) {
+    assert_eq!(into.len(), from.len(), "add_grads: parameter lists differ");
+    into.into_par_iter()
+        .zip(from)
+        .for_each(|(p, q)| p.grad += &q.grad);
+}
+
+/// `into[i]` takes `from[i]`'s value and a zero gradient, in its own buffers: a network kept
+/// for a second half of a batch made again the copy of `from` it has to be at every step,
+/// without allocating it anew.
+pub fn copy_for_gradients(into: Vec<&mut Param>, from: Vec<&Param>) {
+    assert_eq!(
+        into.len(),
+        from.len(),
+        "copy_for_gradients: parameter lists differ"
+    );
+    into.into_par_iter().zip(from).for_each(|(p, q)| {
+        p.value.copy_from(&q.value);
+        p.grad.fill(0.0);
+    });
 }

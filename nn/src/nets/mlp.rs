@@ -123,9 +123,7 @@ impl Mlp {
 
     /// Adds `other`'s gradients (a [`Mlp::gradient_copy`] of this network) to this one's.
     pub fn absorb_grads(&mut self, other: &Mlp) {
-        for (p, q) in self.params_mut().into_iter().zip(other.params()) {
-            p.grad += &q.grad;
-        }
+        crate::layers::add_grads(self.params_mut(), other.params());
     }
 
     /// Every parameter, layer by layer, weight before bias.

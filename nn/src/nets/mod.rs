@@ -7,7 +7,7 @@ mod score_net;
 
 pub use critic::{IqlCritic, TwinQ};
 pub use mlp::{Mlp, MlpTape};
-pub use score_net::{ScoreNet, ScoreNetTape};
+pub use score_net::{Masks, ScoreNet, ScoreNetTape};
 pub use srpo_infer::weights::LoadError;
 
 use srpo_model_format::{Activation, BehaviorSpec, CriticSpec, ModelFile, ModelInfo, WeightsError};

@@ -14,10 +14,10 @@ use srpo_infer::weights::{BlockWeights, ScoreNetWeights};
 use super::LoadError;
 use crate::layers::{
     Dropout, GaussianFourier, LayerNorm, LayerNormCache, Linear, Param, activation_backward,
-    activation_forward, activation_in_place,
+    activation_forward, activation_in_place, add_grads, copy_for_gradients,
 };
 use crate::rng::Rng;
-use crate::tensor::{Mat, vstack};
+use crate::tensor::{BLOCK_COLS, Mat, vstack};
 
 const MISH: Activation = Activation::Mish;
 
@@ -58,6 +58,18 @@ pub struct ScoreNetTape {
     o: Mat,
     /// ε̂ `[act, batch]`.
     pub output: Mat,
+}
+
+/// The dropout masks of one training pass: a seed per residual block
+/// ([`ScoreNet::draw_masks`]) and the batch column of the pass's first sample, so that a part
+/// of a batch is masked as the same columns of the whole batch would be.
+#[derive(Debug, Clone, Copy)]
+pub struct Masks<'a> {
+    /// One seed per residual block.
+    pub seeds: &'a [u64],
+    /// The column of the pass's first sample in the whole batch (a multiple of
+    /// [`BLOCK_COLS`]).
+    pub first_sample: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -149,20 +161,51 @@ impl ScoreNet {
         s: &Mat,
         train: Option<&mut Rng>,
     ) -> ScoreNetTape {
-        self.run(x_t, t, s, train)
+        let seeds = train.map(|rng| self.draw_masks(rng));
+        let masks = seeds.as_deref().map(|seeds| Masks {
+            seeds,
+            first_sample: 0,
+        });
+        self.forward_tape_masked(x_t, t, s, masks)
     }
 
-    fn run(&self, x_t: &Mat, t: &[f32], s: &Mat, mut train: Option<&mut Rng>) -> ScoreNetTape {
+    /// The seeds of one training pass's dropout masks, drawn from `rng` as
+    /// [`ScoreNet::forward_tape`] draws them.
+    pub fn draw_masks(&self, rng: &mut Rng) -> Vec<u64> {
+        self.blocks.iter().map(|_| rng.next_u64()).collect()
+    }
+
+    /// [`ScoreNet::forward_tape`] with the masks drawn already (`None`: evaluation mode).
+    ///
+    /// # Panics
+    /// If `masks` has not one seed per block or its first sample is not at a block of
+    /// [`BLOCK_COLS`] (a programming error).
+    pub fn forward_tape_masked(
+        &self,
+        x_t: &Mat,
+        t: &[f32],
+        s: &Mat,
+        masks: Option<Masks>,
+    ) -> ScoreNetTape {
+        if let Some(m) = masks {
+            assert!(
+                m.seeds.len() == self.blocks.len() && m.first_sample % BLOCK_COLS == 0,
+                "dropout masks for {} blocks from sample {}",
+                m.seeds.len(),
+                m.first_sample
+            );
+        }
         let emb = self.embed.forward(t);
         let (c1, m1) = self.cond0.forward_act(&emb, MISH);
         let temb = self.cond2.forward(&m1);
         let input = vstack(&[x_t, s, &temb]);
         let mut h = self.fc.forward(&input);
         let mut blocks = Vec::with_capacity(self.blocks.len());
-        for b in &self.blocks {
-            let (d, mask) = match train.as_deref_mut() {
-                Some(rng) => {
-                    let (d, m) = self.dropout.forward_train(&h, rng);
+        for (i, b) in self.blocks.iter().enumerate() {
+            let (d, mask) = match masks {
+                Some(m) => {
+                    let first_block = m.first_sample / BLOCK_COLS;
+                    let (d, m) = self.dropout.forward_seeded(&h, m.seeds[i], first_block);
                     (d, Some(m))
                 }
                 None => (h.clone(), None),
@@ -219,6 +262,19 @@ impl ScoreNet {
         let dm1 = self.cond2.backward_input(&dtemb);
         let dc1 = activation_backward(MISH, &tape.c1, dm1);
         self.cond0.backward_params(&tape.emb, &dc1);
+    }
+
+    /// Makes this network (of `net`'s widths) a gradient copy of `net`: its values, zero
+    /// gradients, in this network's buffers. A second half of a batch accumulates into it on
+    /// another thread, then [`ScoreNet::absorb_grads`] adds them to `net`'s.
+    pub fn copy_for_gradients(&mut self, net: &ScoreNet) {
+        copy_for_gradients(self.params_mut(), net.params());
+    }
+
+    /// Adds `other`'s gradients (a [`ScoreNet::copy_for_gradients`] of this network) to this
+    /// one's.
+    pub fn absorb_grads(&mut self, other: &ScoreNet) {
+        add_grads(self.params_mut(), other.params());
     }
 
     /// Every trainable parameter (the Fourier frequencies and the unused `residual` layers

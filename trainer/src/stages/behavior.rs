@@ -6,10 +6,10 @@
 //! publishes (`srpo-train --behavior-ema`); upstream publishes the last iterate.
 
 use srpo_model_format::BehaviorSpec;
-use srpo_nn::nets::ScoreNet;
+use srpo_nn::nets::{Masks, ScoreNet};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
-use srpo_nn::tensor::Mat;
+use srpo_nn::tensor::{Mat, half_cut, on_this_thread};
 use srpo_nn::vp::VpSchedule;
 
 use super::Batch;
@@ -26,31 +26,63 @@ pub fn diffuse(vp: &VpSchedule, a: &Mat, t: &[f32], z: &Mat) -> Mat {
     x
 }
 
-/// The ε-MSE loss for fixed `t` and `z`; with `train` (dropout masks) it also accumulates the
-/// network's gradients.
-pub fn loss(
+/// The ε-MSE loss for fixed `t` and `z`, in evaluation mode (no dropout, no gradients).
+pub fn loss(net: &ScoreNet, s: &Mat, a: &Mat, t: &[f32], z: &Mat) -> f32 {
+    let x_t = diffuse(&VpSchedule::default(), a, t, z);
+    let output = net.forward_tape(&x_t, t, s, None).output;
+    (squared_sum(&(output - z)) / s.ncols() as f64) as f32
+}
+
+/// The training loss for fixed `t` and `z`, dropout masks from `rng`; accumulates `net`'s
+/// gradients. A batch of two blocks or more runs as two halves side by side, each with its
+/// products on its own thread (the second half on `second`, made a gradient copy of `net`
+/// here, its gradients added to `net`'s after): splitting each product instead leaves the
+/// second thread idle through every pass too small to split. The masks, and so the result up
+/// to the order of the gradients' sums, are the whole batch's.
+pub fn train_loss(
     net: &mut ScoreNet,
-    s: &Mat,
-    a: &Mat,
+    second: &mut ScoreNet,
+    batch: (&Mat, &Mat),
     t: &[f32],
     z: &Mat,
-    train: Option<&mut Rng>,
+    rng: &mut Rng,
 ) -> f32 {
-    let vp = VpSchedule::default();
-    let x_t = diffuse(&vp, a, t, z);
-    let training = train.is_some();
-    let tape = net.forward_tape(&x_t, t, s, train);
-    let diff = &tape.output - z;
-    let b = s.ncols() as f32;
-    let loss = diff
-        .iter()
-        .map(|d| f64::from(*d) * f64::from(*d))
-        .sum::<f64>()
-        / f64::from(b);
-    if training {
-        net.backward(&tape, &(diff * (2.0 / b)));
-    }
-    loss as f32
+    let (s, a) = batch;
+    let x_t = diffuse(&VpSchedule::default(), a, t, z);
+    let seeds = net.draw_masks(rng);
+    let n = s.ncols();
+    let scale = 2.0 / n as f32;
+    // Σ‖ε̂ − z‖² over the columns [lo, hi), and their share of the mean's gradient
+    let part = |net: &mut ScoreNet, lo: usize, hi: usize| {
+        let cols = |m: &Mat| m.columns(lo, hi - lo).into_owned();
+        let masks = Masks {
+            seeds: &seeds,
+            first_sample: lo,
+        };
+        let tape = net.forward_tape_masked(&cols(&x_t), &t[lo..hi], &cols(s), Some(masks));
+        let diff = &tape.output - &cols(z);
+        let sum = squared_sum(&diff);
+        net.backward(&tape, &(diff * scale));
+        sum
+    };
+    let cut = half_cut(n);
+    let sum = if cut == n {
+        part(net, 0, n)
+    } else {
+        second.copy_for_gradients(net);
+        let (first, rest) = rayon::join(
+            || on_this_thread(|| part(net, 0, cut)),
+            || on_this_thread(|| part(second, cut, n)),
+        );
+        net.absorb_grads(second);
+        first + rest
+    };
+    (sum / n as f64) as f32
+}
+
+/// Σ v² in f64.
+fn squared_sum(m: &Mat) -> f64 {
+    m.iter().map(|v| f64::from(*v) * f64::from(*v)).sum()
 }
 
 /// An exponential moving average of the behaviour model's weights, `ψ̄ ← d_k ψ̄ + (1 − d_k) ψ`
@@ -89,6 +121,9 @@ pub struct BehaviorStage {
     pub lr: f32,
     /// The weights' moving average, if the stage publishes one.
     pub ema: Option<Ema>,
+    /// The network the second half of every batch runs on ([`train_loss`]), kept between
+    /// steps so that its buffers are not allocated anew each time.
+    second: Option<ScoreNet>,
 }
 
 impl BehaviorStage {
@@ -106,6 +141,7 @@ impl BehaviorStage {
             opt,
             lr,
             ema: None,
+            second: None,
         }
     }
 
@@ -134,7 +170,8 @@ impl BehaviorStage {
             .collect();
         let mut z = Mat::zeros(batch.a.nrows(), n);
         rng.fill_normal(z.as_mut_slice());
-        let l = loss(&mut self.net, &batch.s, &batch.a, &t, &z, Some(rng));
+        let second = self.second.get_or_insert_with(|| self.net.clone());
+        let l = train_loss(&mut self.net, second, (&batch.s, &batch.a), &t, &z, rng);
         self.opt.step(self.net.params_mut(), self.lr);
         if let Some(e) = &mut self.ema {
             e.update(&self.net, self.opt.step);
@@ -146,6 +183,98 @@ impl BehaviorStage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`train_loss`] on two halves against the whole batch in one pass: the same loss and
+    /// gradients to f32 rounding (so the same dropout masks), also at a second step after the
+    /// weights moved (the kept second network is refreshed), and the same bits on 1 and 3
+    /// threads.
+    #[test]
+    fn halves_train_like_the_whole_batch() {
+        let spec = BehaviorSpec {
+            hidden: 16,
+            ff: 32,
+            blocks: 2,
+            cond: 8,
+            fourier: 4,
+        };
+        // 200 samples: cut at 128, an uneven split; 10: not cut
+        for n in [200, 10] {
+            let mut rng = Rng::new(3);
+            let mut got = ScoreNet::init(spec, 3, 2, &mut rng);
+            let mut want = got.clone();
+            let mut second = got.clone();
+            let batch = Batch::random((3, 2), n, &mut rng);
+            for step in 0..2 {
+                let t: Vec<f32> = (0..n).map(|_| rng.uniform() * 0.99 + 0.01).collect();
+                let mut z = Mat::zeros(2, n);
+                rng.fill_normal(z.as_mut_slice());
+                let mut masks = rng.clone();
+                let x_t = diffuse(&VpSchedule::default(), &batch.a, &t, &z);
+                let tape = want.forward_tape(&x_t, &t, &batch.s, Some(&mut masks.clone()));
+                let diff = &tape.output - &z;
+                let whole = (squared_sum(&diff) / n as f64) as f32;
+                want.backward(&tape, &(diff * (2.0 / n as f32)));
+                let l = train_loss(
+                    &mut got,
+                    &mut second,
+                    (&batch.s, &batch.a),
+                    &t,
+                    &z,
+                    &mut masks,
+                );
+                assert!(
+                    (l - whole).abs() <= 1e-6 * whole,
+                    "{n}/{step}: {l} vs {whole}"
+                );
+                for (i, (g, w)) in got.params().iter().zip(want.params()).enumerate() {
+                    assert!(
+                        w.grad.norm() > 0.0,
+                        "{n}/{step}: tensor {i} has no gradient"
+                    );
+                    let err = (&g.grad - &w.grad).norm();
+                    assert!(
+                        err <= 1e-5 * w.grad.norm(),
+                        "{n}/{step}: tensor {i}: error {err} of {}",
+                        w.grad.norm()
+                    );
+                }
+                // move both networks' weights the same way before the next step
+                for net in [&mut got, &mut want] {
+                    for p in net.params_mut() {
+                        p.value.iter_mut().for_each(|v| *v = 0.9 * *v + 0.01);
+                    }
+                }
+            }
+        }
+        let bits = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            let mut rng = Rng::new(4);
+            let mut net = ScoreNet::init(spec, 3, 2, &mut rng);
+            let mut second = net.clone();
+            let batch = Batch::random((3, 2), 200, &mut rng);
+            let t = vec![0.5; 200];
+            let z = Mat::from_fn(2, 200, |i, j| (i as f32 - 0.5) * (j as f32 / 100.0 - 1.0));
+            let l = pool.install(|| {
+                train_loss(
+                    &mut net,
+                    &mut second,
+                    (&batch.s, &batch.a),
+                    &t,
+                    &z,
+                    &mut rng,
+                )
+            });
+            let mut out = vec![l.to_bits()];
+            for p in net.params() {
+                out.extend(p.grad.iter().map(|v| v.to_bits()));
+            }
+            out
+        };
+        assert_eq!(bits(1), bits(3), "the result depends on the thread count");
+    }
 
     #[test]
     fn the_average_ramps_up_to_its_decay() {
