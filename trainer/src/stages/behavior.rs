@@ -9,7 +9,7 @@ use srpo_model_format::BehaviorSpec;
 use srpo_nn::nets::{Masks, ScoreNet};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
-use srpo_nn::tensor::{Mat, half_cut, on_this_thread};
+use srpo_nn::tensor::{Mat, half_cut, on_this_thread, split_cols};
 use srpo_nn::vp::VpSchedule;
 
 use super::Batch;
@@ -35,13 +35,14 @@ pub fn loss(net: &ScoreNet, s: &Mat, a: &Mat, t: &[f32], z: &Mat) -> f32 {
 
 /// The training loss for fixed `t` and `z`, dropout masks from `rng`; accumulates `net`'s
 /// gradients. A batch of two blocks or more runs as two halves side by side, each with its
-/// products on its own thread (the second half on `second`, made a gradient copy of `net`
-/// here, its gradients added to `net`'s after): splitting each product instead leaves the
-/// second thread idle through every pass too small to split. The masks, and so the result up
-/// to the order of the gradients' sums, are the whole batch's.
+/// products on its own thread (the second half on `second`, made here a gradient copy of
+/// `net` in the buffers kept from the last step, its gradients added to `net`'s after):
+/// splitting each product instead leaves the second thread idle through every pass too small
+/// to split. The masks, and so the result up to the order of the gradients' sums, are the
+/// whole batch's.
 pub fn train_loss(
     net: &mut ScoreNet,
-    second: &mut ScoreNet,
+    second: &mut Option<ScoreNet>,
     batch: (&Mat, &Mat),
     t: &[f32],
     z: &Mat,
@@ -52,27 +53,33 @@ pub fn train_loss(
     let seeds = net.draw_masks(rng);
     let n = s.ncols();
     let scale = 2.0 / n as f32;
-    // Σ‖ε̂ − z‖² over the columns [lo, hi), and their share of the mean's gradient
-    let part = |net: &mut ScoreNet, lo: usize, hi: usize| {
-        let cols = |m: &Mat| m.columns(lo, hi - lo).into_owned();
+    // Σ‖ε̂ − z‖² over the samples from `first` on, and their share of the mean's gradient
+    let part = |net: &mut ScoreNet, (x_t, t, s, z): (&Mat, &[f32], &Mat, &Mat), first| {
         let masks = Masks {
             seeds: &seeds,
-            first_sample: lo,
+            first_sample: first,
         };
-        let tape = net.forward_tape_masked(&cols(&x_t), &t[lo..hi], &cols(s), Some(masks));
-        let diff = &tape.output - &cols(z);
+        let tape = net.forward_tape_masked(x_t, t, s, Some(masks));
+        let diff = &tape.output - z;
         let sum = squared_sum(&diff);
         net.backward(&tape, &(diff * scale));
         sum
     };
     let cut = half_cut(n);
     let sum = if cut == n {
-        part(net, 0, n)
+        part(net, (&x_t, t, s, z), 0)
     } else {
+        let second = second.get_or_insert_with(|| net.clone());
         second.copy_for_gradients(net);
+        let ((x_a, x_b), (s_a, s_b), (z_a, z_b)) = (
+            split_cols(&x_t, cut),
+            split_cols(s, cut),
+            split_cols(z, cut),
+        );
+        let (t_a, t_b) = t.split_at(cut);
         let (first, rest) = rayon::join(
-            || on_this_thread(|| part(net, 0, cut)),
-            || on_this_thread(|| part(second, cut, n)),
+            || on_this_thread(|| part(net, (&x_a, t_a, &s_a, &z_a), 0)),
+            || on_this_thread(|| part(second, (&x_b, t_b, &s_b, &z_b), cut)),
         );
         net.absorb_grads(second);
         first + rest
@@ -121,8 +128,9 @@ pub struct BehaviorStage {
     pub lr: f32,
     /// The weights' moving average, if the stage publishes one.
     pub ema: Option<Ema>,
-    /// The network the second half of every batch runs on ([`train_loss`]), kept between
-    /// steps so that its buffers are not allocated anew each time.
+    /// The network the second half of every batch runs on ([`train_loss`]; made at the first
+    /// batch large enough to cut), kept between steps so that its buffers are not allocated
+    /// anew each time.
     second: Option<ScoreNet>,
 }
 
@@ -170,8 +178,14 @@ impl BehaviorStage {
             .collect();
         let mut z = Mat::zeros(batch.a.nrows(), n);
         rng.fill_normal(z.as_mut_slice());
-        let second = self.second.get_or_insert_with(|| self.net.clone());
-        let l = train_loss(&mut self.net, second, (&batch.s, &batch.a), &t, &z, rng);
+        let l = train_loss(
+            &mut self.net,
+            &mut self.second,
+            (&batch.s, &batch.a),
+            &t,
+            &z,
+            rng,
+        );
         self.opt.step(self.net.params_mut(), self.lr);
         if let Some(e) = &mut self.ema {
             e.update(&self.net, self.opt.step);
@@ -202,7 +216,7 @@ mod tests {
             let mut rng = Rng::new(3);
             let mut got = ScoreNet::init(spec, 3, 2, &mut rng);
             let mut want = got.clone();
-            let mut second = got.clone();
+            let mut second = None;
             let batch = Batch::random((3, 2), n, &mut rng);
             for step in 0..2 {
                 let t: Vec<f32> = (0..n).map(|_| rng.uniform() * 0.99 + 0.01).collect();
@@ -253,7 +267,7 @@ mod tests {
                 .expect("pool");
             let mut rng = Rng::new(4);
             let mut net = ScoreNet::init(spec, 3, 2, &mut rng);
-            let mut second = net.clone();
+            let mut second = None;
             let batch = Batch::random((3, 2), 200, &mut rng);
             let t = vec![0.5; 200];
             let z = Mat::from_fn(2, 200, |i, j| (i as f32 - 0.5) * (j as f32 / 100.0 - 1.0));
