@@ -139,11 +139,65 @@ const BETA_TABLE: &[(&str, f32)] = &[
 /// β in Q units (no guidance normalisation) when the task is not in upstream's table.
 pub const DEFAULT_BETA: f32 = 0.05;
 
+/// The largest β [`beta_from_coverage`] gives. Data whose actions fill the action box at
+/// every state (coverage near 1) would otherwise get an unbounded β; beyond this one the
+/// policy would be the critic's argmax alone, which no data set here was measured at.
+pub const COVERAGE_BETA_MAX: f32 = 1.0;
+
 /// β of the default outside AntMaze, where ∇ₐQ is divided by its batch RMS
-/// ([`GuidanceNorm::Batch`]): the critic pushes with a tenth of the unit-variance score term's
-/// scale whatever the rewards' units. Upstream's table cannot carry over: its β is in Q units,
-/// tuned per D4RL task (docs/TRAINING.md, "Defaults that follow from the data").
-pub const BATCH_BETA: f32 = 0.1;
+/// ([`GuidanceNorm::Batch`]): 1 ÷ (coverage − 1), the inverse of how much more the behaviour
+/// model's ε-loss is at actions drawn uniformly from the box than at the data's own
+/// ([`crate::stages::policy::EpsLevels::coverage`]), at most [`COVERAGE_BETA_MAX`].
+///
+/// ∇ₐQ is fitted on the data's actions only, so how far it can be followed depends on how
+/// much of the box the data leave out at a state: for a Gaussian behaviour, coverage − 1 is
+/// about the box's mean square distance from the mode over the data's spread, minus one. One
+/// policy's data (halfcheetah-medium, coverage 12–14) get about 0.08, a replay buffer (6)
+/// 0.2, half-random data (2.6) 0.6, random actions the maximum (docs/QUALITY.md).
+pub fn beta_from_coverage(coverage: f32) -> f32 {
+    if coverage > 1.0 {
+        (1.0 / (coverage - 1.0)).min(COVERAGE_BETA_MAX)
+    } else {
+        COVERAGE_BETA_MAX
+    }
+}
+
+/// How the policy stage's β is set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Beta {
+    /// This number: `--beta`, or upstream's table under `--guidance-norm off|sample`.
+    Given(f32),
+    /// [`beta_from_coverage`], measured on the behaviour model when the policy stage starts:
+    /// the default under `--guidance-norm batch`.
+    Coverage,
+    /// [`Beta::Coverage`] once measured: the coverage and the β it gave.
+    Measured {
+        /// The behaviour model's coverage of the action box.
+        coverage: f32,
+        /// [`beta_from_coverage`] of it.
+        beta: f32,
+    },
+}
+
+impl Beta {
+    /// The number, once known.
+    pub fn value(self) -> Option<f32> {
+        match self {
+            Beta::Given(b) | Beta::Measured { beta: b, .. } => Some(b),
+            Beta::Coverage => None,
+        }
+    }
+}
+
+impl std::fmt::Display for Beta {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Beta::Given(b) => write!(f, "{b}"),
+            Beta::Coverage => write!(f, "from the data's coverage"),
+            Beta::Measured { coverage, beta } => write!(f, "{beta} (coverage {coverage})"),
+        }
+    }
+}
 
 /// β of the generated 2D bandits (`bandit-*`; not upstream's): their rewards lie in [0, 1],
 /// so ∇ₐQ is small next to the score term and a larger β lets the policy pick the best mode.
@@ -165,23 +219,23 @@ pub fn beta_for_task(task: &str) -> Option<f32> {
 /// Where a default β came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BetaOrigin {
-    /// [`BATCH_BETA`]: batch-normalised guidance needs no table.
-    Normalised,
+    /// [`Beta::Coverage`]: batch-normalised guidance needs no table.
+    Coverage,
     /// Upstream's table, or the bandits' β.
     Table,
     /// [`DEFAULT_BETA`]: the task is not in upstream's table (worth a warning).
     NotInTable,
 }
 
-/// β when none is given and where it came from: [`BATCH_BETA`] for batch-normalised guidance,
-/// else upstream's table (its units: Q without normalisation, or per-sample-normalised ∇ₐQ on
-/// AntMaze), [`DEFAULT_BETA`] for a task not in it.
-pub fn default_beta(task: &str, norm: GuidanceNorm) -> (f32, BetaOrigin) {
+/// β when none is given and where it came from: [`Beta::Coverage`] for batch-normalised
+/// guidance, else upstream's table (its units: Q without normalisation, or
+/// per-sample-normalised ∇ₐQ on AntMaze), [`DEFAULT_BETA`] for a task not in it.
+pub fn default_beta(task: &str, norm: GuidanceNorm) -> (Beta, BetaOrigin) {
     match norm {
-        GuidanceNorm::Batch => (BATCH_BETA, BetaOrigin::Normalised),
+        GuidanceNorm::Batch => (Beta::Coverage, BetaOrigin::Coverage),
         GuidanceNorm::Off | GuidanceNorm::Sample => match beta_for_task(task) {
-            Some(b) => (b, BetaOrigin::Table),
-            None => (DEFAULT_BETA, BetaOrigin::NotInTable),
+            Some(b) => (Beta::Given(b), BetaOrigin::Table),
+            None => (Beta::Given(DEFAULT_BETA), BetaOrigin::NotInTable),
         },
     }
 }
@@ -206,7 +260,7 @@ pub struct TrainConfig {
     /// AWR's weighting (used when the objective is AWR).
     pub awr: AwrConfig,
     /// β.
-    pub beta: f32,
+    pub beta: Beta,
     /// ω(t).
     pub weighting: Weighting,
     /// How ∇ₐQ combines the twin heads.
@@ -259,11 +313,12 @@ impl TrainConfig {
         }
     }
 
-    /// The policy stage's loss under this configuration.
-    pub fn policy_loss(&self) -> PolicyLoss {
-        match self.objective {
+    /// The policy stage's loss under this configuration; `None` for SRPO while β is still
+    /// to be measured ([`Beta::Coverage`]).
+    pub fn policy_loss(&self) -> Option<PolicyLoss> {
+        Some(match self.objective {
             Objective::Srpo => PolicyLoss::Srpo(SrpoConfig {
-                beta: self.beta,
+                beta: self.beta.value()?,
                 weighting: self.weighting,
                 twin: self.twin,
                 baseline: self.baseline,
@@ -271,7 +326,7 @@ impl TrainConfig {
             }),
             Objective::Bc => PolicyLoss::Bc,
             Objective::Awr => PolicyLoss::Awr(self.awr),
-        }
+        })
     }
 
     /// The objective and the settings it depends on, for the model files' provenance.
@@ -309,7 +364,7 @@ mod tests {
             c.guidance_norm == GuidanceNorm::Sample && c.expectile == 0.9 && c.policy_layers == 4
         );
         assert_eq!(c.reward_scale, RewardScale::Antmaze);
-        assert_eq!((c.beta, c.weighting), (0.06, Weighting::Vds));
+        assert_eq!((c.beta, c.weighting), (Beta::Given(0.06), Weighting::Vds));
         let c = TrainConfig::for_task("hopper-medium-v2", Preset::Paper, 0);
         assert!(c.expectile == 0.7 && c.policy_layers == 2);
         assert_eq!(
@@ -317,26 +372,26 @@ mod tests {
             (
                 GuidanceNorm::Batch,
                 Weighting::Score,
-                BATCH_BETA,
+                Beta::Coverage,
                 RewardScale::Spread
             )
         );
         // upstream's locomotion β is reached by turning the normalisation off
         assert_eq!(
             default_beta("hopper-medium-v2", GuidanceNorm::Off),
-            (0.05, BetaOrigin::Table)
+            (Beta::Given(0.05), BetaOrigin::Table)
         );
         assert_eq!(
             default_beta("halfcheetah-medium", GuidanceNorm::Off),
-            (0.2, BetaOrigin::Table)
+            (Beta::Given(0.2), BetaOrigin::Table)
         );
         assert_eq!(
             default_beta("pendulum-medium", GuidanceNorm::Off),
-            (DEFAULT_BETA, BetaOrigin::NotInTable)
+            (Beta::Given(DEFAULT_BETA), BetaOrigin::NotInTable)
         );
         assert_eq!(
             default_beta("pendulum-medium", GuidanceNorm::Batch),
-            (BATCH_BETA, BetaOrigin::Normalised)
+            (Beta::Coverage, BetaOrigin::Coverage)
         );
         assert_eq!(
             c.preset.behavior,
@@ -345,5 +400,16 @@ mod tests {
                 batch: 2048
             }
         );
+    }
+
+    #[test]
+    fn beta_from_coverage_is_the_inverse_excess_up_to_its_maximum() {
+        assert!((beta_from_coverage(11.0) - 0.1).abs() < 1e-6);
+        assert!((beta_from_coverage(3.0) - 0.5).abs() < 1e-6);
+        // full coverage, and a noisy estimate at or below it
+        for c in [1.5, 1.01, 1.0, 0.98, f32::NAN] {
+            assert_eq!(beta_from_coverage(c), COVERAGE_BETA_MAX, "{c}");
+        }
+        assert!(beta_from_coverage(40.0) < beta_from_coverage(12.0));
     }
 }

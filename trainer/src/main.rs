@@ -18,7 +18,7 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use srpo_nn::rng::Rng;
 use srpo_train::TrainError;
-use srpo_train::config::{BetaOrigin, Preset, TrainConfig, default_beta};
+use srpo_train::config::{Beta, BetaOrigin, Preset, TrainConfig, default_beta};
 use srpo_train::data::bandit::Bandit;
 use srpo_train::data::{Dataset, RewardScale};
 use srpo_train::envs::pendulum;
@@ -41,8 +41,9 @@ enum Builtin {
 /// target twin-Q mean, no ε baseline; τ 0.7, or 0.9 and RMS-normalised ∇Q and 4 policy layers
 /// when the task name contains "maze"). Three defaults follow from the data instead of
 /// upstream's task names (docs/TRAINING.md): rewards divided by the per-step spread
-/// (--reward-scale), ∇ₐQ by its batch RMS with β 0.1 (--guidance-norm), ω = α/σ (--weighting);
-/// AntMaze keeps upstream's. Presets only change
+/// (--reward-scale), ∇ₐQ by its batch RMS (--guidance-norm) with β from how much of the
+/// action box the data's actions cover (--beta), ω = α/σ (--weighting); AntMaze keeps
+/// upstream's. Presets only change
 /// step counts, batch sizes and (tiny) network widths; every flag below that changes the
 /// algorithm says so. --objective bc|awr trains a baseline policy in place of SRPO's (same
 /// data, critic, network and schedule), for tables that show what SRPO adds.
@@ -102,9 +103,14 @@ struct Cli {
     /// AWR's temperature T (default 3, 10 for AntMaze, as upstream).
     #[arg(long)]
     awr_temperature: Option<f32>,
-    /// Temperature β. Default 0.1 with --guidance-norm batch (the critic's push relative to
-    /// the score term); with `off` or `sample`, upstream's per-task table (0.2 for
-    /// halfcheetah-medium, 0.05 for tasks not in it, 0.2 for --bandit).
+    /// Temperature β. With --guidance-norm batch (the default outside AntMaze) β is the
+    /// critic's push relative to the score term, and by default it follows from the data:
+    /// 1 ÷ (coverage − 1), at most 1, where the coverage is how much more the behaviour
+    /// model's ε-loss is at actions drawn uniformly from the action box than at the data's own
+    /// (about 1 when the data's actions fill the box, 12–14 on one policy's halfcheetah-medium,
+    /// so β 0.08 there; measured at the start of the policy stage and printed). With `off` or
+    /// `sample`, upstream's per-task table (0.2 for halfcheetah-medium, 0.05 for tasks not in
+    /// it, 0.2 for --bandit).
     #[arg(long)]
     beta: Option<f32>,
     /// ω(t) of the score term (upstream --WT, whose default is vds = σ²; ours: score = α/σ,
@@ -258,7 +264,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         if !(b.is_finite() && b >= 0.0) {
             bail!("--beta must be a finite number ≥ 0, got {b}");
         }
-        cfg.beta = b;
+        cfg.beta = Beta::Given(b);
     }
     cfg.objective = cli.objective;
     if let Some(t) = cli.awr_temperature {

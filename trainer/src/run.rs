@@ -20,13 +20,13 @@ use srpo_nn::rng::Rng;
 
 use crate::TrainError;
 use crate::checkpoint::{StageFile, finished_path, lock_stage, resume_path};
-use crate::config::{StagePlan, TrainConfig};
+use crate::config::{Beta, COVERAGE_BETA_MAX, StagePlan, TrainConfig, beta_from_coverage};
 use crate::data::{Dataset, Sampler};
 use crate::report::StageLog;
 use crate::stages::Batch;
 use crate::stages::behavior::BehaviorStage;
 use crate::stages::critic::{CriticStage, IqlConfig};
-use crate::stages::policy::{Objective, PolicyStage, data_eps_loss};
+use crate::stages::policy::{Objective, PolicyStage, eps_levels};
 
 /// Which stages a run trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -213,7 +213,13 @@ fn stage_settings(stage: &str, cfg: &TrainConfig) -> Vec<(&'static str, String, 
             let mut v = vec![("srpo.objective", cfg.objective.name().into(), "--objective")];
             match cfg.objective {
                 Objective::Srpo => v.extend([
-                    ("srpo.beta", cfg.beta.to_string(), "--beta"),
+                    (
+                        "srpo.beta",
+                        cfg.beta
+                            .value()
+                            .map_or_else(|| cfg.beta.to_string(), |b| b.to_string()),
+                        "--beta",
+                    ),
                     (
                         "srpo.weighting",
                         format!("{:?}", cfg.weighting),
@@ -853,9 +859,18 @@ fn policy_stage(
     // a version is written in milliseconds: an older temporary is a crashed write's
     VersionLock::acquire(&opts.out)?
         .remove_stale_temporaries(std::time::Duration::from_secs(60))?;
+    let measured;
+    let cfg = if cfg.objective == Objective::Srpo {
+        measured = with_measured_beta(cfg, behavior, data);
+        &measured
+    } else {
+        cfg
+    };
     let (s, a) = (data.obs_dim, data.act_dim);
     let plan = cfg.preset.policy;
-    let loss = cfg.policy_loss();
+    let loss = cfg
+        .policy_loss()
+        .ok_or_else(|| TrainError::Stage("SRPO's β was not measured".into()))?;
     let schedule = Cosine {
         lr: 3e-4,
         lr_min: 0.0,
@@ -878,14 +893,6 @@ fn policy_stage(
         )
         .map_err(|e| stage_err(&path, e))?;
         file.take_adam(&path, "opt", &mut st.opt)?;
-    }
-    if cfg.objective == Objective::Srpo {
-        // its own stream: the training's draws are the same with or without it
-        let level = data_eps_loss(behavior, data, &mut stage_rng(cfg.seed, 4));
-        eprintln!(
-            "srpo-train: the behaviour model's ε-loss at the data's own actions is {level:.4}; \
-             the log's eps_loss is the same at the policy's (lower: more typical of the data)"
-        );
     }
     let writer = VersionWriter {
         out: &opts.out,
@@ -914,6 +921,27 @@ fn policy_stage(
     runner.writer.write(&runner.st.policy, plan.steps)?;
     let _ = std::fs::remove_file(resume_path(&opts.out, NAME));
     Ok((report, runner.writer.written))
+}
+
+/// `cfg` with SRPO's β measured if the rule asks for it ([`Beta::Coverage`]), after printing
+/// the behaviour model's ε-loss levels the policy log is read against.
+fn with_measured_beta(cfg: &TrainConfig, behavior: &ScoreNet, data: &Dataset) -> TrainConfig {
+    // its own stream: the training's draws are the same with or without it
+    let levels = eps_levels(behavior, data, &mut stage_rng(cfg.seed, 4));
+    let coverage = levels.coverage();
+    eprintln!(
+        "srpo-train: the behaviour model's ε-loss at the data's own actions is {:.4}; the \
+         log's eps_loss is the same at the policy's (lower: more typical of the data). At \
+         uniform actions in the box it is {:.4}: coverage {coverage:.3}",
+        levels.data, levels.uniform
+    );
+    let mut cfg = cfg.clone();
+    if cfg.beta == Beta::Coverage {
+        let beta = beta_from_coverage(coverage);
+        eprintln!("srpo-train: β = 1/(coverage − 1), at most {COVERAGE_BETA_MAX}: {beta:.4}");
+        cfg.beta = Beta::Measured { coverage, beta };
+    }
+    cfg
 }
 
 fn prefixed(

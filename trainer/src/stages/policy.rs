@@ -101,7 +101,7 @@ pub struct SrpoGrad {
     /// the units β multiplies (for logging).
     pub dq_rms: f32,
     /// The behaviour model's ε-loss Σₐ(ε̂ − z)² at the actions (before the baseline): how
-    /// typical of the data they are ([`data_eps_loss`] is the data's own level).
+    /// typical of the data they are ([`EpsLevels::data`] is the data's own level).
     pub eps_loss: f32,
 }
 
@@ -231,41 +231,69 @@ fn draw_noise(act_dim: usize, b: usize, rng: &mut Rng) -> (Vec<f32>, Mat) {
     (t, z)
 }
 
-/// Rows of the data [`data_eps_loss`] averages over (about 1.5 % standard error on a
-/// Gaussian behaviour; a second or so of behaviour-model passes).
+/// Rows of the data [`eps_levels`] averages over (about 1.5 % standard error on a Gaussian
+/// behaviour; a few seconds of behaviour-model passes).
 pub const DATA_ROWS: usize = 256 * 256;
 
-/// The behaviour model's ε-loss Σₐ(ε̂ − z)² at the data's own actions, on [`DATA_ROWS`]
-/// random rows with the policy stage's times and noise: the level the log's `eps_loss` (the
-/// same at the policy's actions) is read against.
-///
-/// Below it, the policy's actions are more typical of the behaviour than the data's own. For
-/// a Gaussian behaviour N(m, s² I) over A action dimensions and the exact denoiser, the
-/// ε-loss at m + d equals this level exactly when ‖d‖² = A·s² (as far from the mode as a
-/// typical data action), at every diffusion time. Holding the policy to this level with β
-/// as a dual variable was tried and left the data on both HalfCheetah files
-/// (docs/QUALITY.md): the critic's slope is not to be followed that far.
-pub fn data_eps_loss(
+/// The behaviour model's ε-loss Σₐ(ε̂ − z)² at two kinds of action, on the same states, times
+/// and noise ([`eps_levels`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpsLevels {
+    /// At the data's own actions: the level the log's `eps_loss` (the same at the policy's
+    /// actions) is read against.
+    ///
+    /// Below it, the policy's actions are more typical of the behaviour than the data's own.
+    /// For a Gaussian behaviour N(m, s² I) over A action dimensions and the exact denoiser,
+    /// the ε-loss at m + d equals this level exactly when ‖d‖² = A·s² (as far from the mode
+    /// as a typical data action), at every diffusion time. Holding the policy to this level
+    /// with β as a dual variable was tried and left the data on both HalfCheetah files
+    /// (docs/QUALITY.md): the critic's slope is not to be followed that far.
+    pub data: f32,
+    /// At actions drawn uniformly from the action box [−1, 1]^A.
+    pub uniform: f32,
+}
+
+impl EpsLevels {
+    /// How much of the action box the behaviour model leaves out: `uniform ÷ data`, about 1
+    /// when the data's actions fill the box at every state, larger the narrower they are.
+    ///
+    /// For a Gaussian behaviour and the exact denoiser, the ε-loss at a distance d from the
+    /// mode exceeds the data's by σ²α²(‖d‖² − A·s²) ÷ (α²s² + σ²)² at each time, so the ratio
+    /// minus one is the box's mean square distance from the mode over the data's, minus one,
+    /// weighted toward the noisy times.
+    pub fn coverage(&self) -> f32 {
+        self.uniform / self.data
+    }
+}
+
+/// The behaviour model's [`EpsLevels`] on [`DATA_ROWS`] random rows, with the policy stage's
+/// times and noise; the uniform actions share each row's state, time and noise.
+pub fn eps_levels(
     behavior: &(impl NoisePredictor + Sync),
     data: &Dataset,
     rng: &mut Rng,
-) -> f32 {
+) -> EpsLevels {
     let chunk = 256;
-    let mut sum = 0.0f64;
+    let (mut at_data, mut at_uniform) = (0.0f64, 0.0f64);
     for _ in 0..DATA_ROWS / chunk {
         let idx: Vec<u32> = (0..chunk).map(|_| rng.below(data.len()) as u32).collect();
         let batch = Batch::gather(data, &idx);
-        sum += f64::from(eps_loss_at(behavior, &batch.a, &batch.s, rng));
+        let (t, z) = draw_noise(data.act_dim, chunk, rng);
+        let uniform = Mat::from_fn(data.act_dim, chunk, |_, _| 2.0 * rng.uniform() - 1.0);
+        at_data += f64::from(eps_loss_with(behavior, &batch.a, &batch.s, &t, &z));
+        at_uniform += f64::from(eps_loss_with(behavior, &uniform, &batch.s, &t, &z));
     }
-    (sum / (DATA_ROWS / chunk) as f64) as f32
+    let rounds = (DATA_ROWS / chunk) as f64;
+    EpsLevels {
+        data: (at_data / rounds) as f32,
+        uniform: (at_uniform / rounds) as f32,
+    }
 }
 
-/// The behaviour model's ε-loss at actions `a` for states `s`, with fresh times and noise
-/// drawn as a policy step draws them.
-fn eps_loss_at(behavior: &impl NoisePredictor, a: &Mat, s: &Mat, rng: &mut Rng) -> f32 {
-    let (t, z) = draw_noise(a.nrows(), a.ncols(), rng);
-    let a_t = diffuse(&VpSchedule::default(), a, &t, &z);
-    eps_error(&behavior.predict_noise(&a_t, &t, s), &z)
+/// The behaviour model's ε-loss at actions `a` for states `s`, at times `t` with noise `z`.
+fn eps_loss_with(behavior: &impl NoisePredictor, a: &Mat, s: &Mat, t: &[f32], z: &Mat) -> f32 {
+    let a_t = diffuse(&VpSchedule::default(), a, t, z);
+    eps_error(&behavior.predict_noise(&a_t, t, s), z)
 }
 
 /// The mean of the squares, summed in f64 (a batch's gradient has thousands of entries).
@@ -531,7 +559,12 @@ mod tests {
     fn eps_loss_fixed(mix: &GaussianMixture, a: [f32; 2], rng: &mut Rng) -> f32 {
         let (b, rounds) = (256, 4 * DATA_ROWS / 256);
         let (at, s) = (Mat::from_fn(2, b, |i, _| a[i]), Mat::zeros(1, b));
-        let sum: f32 = (0..rounds).map(|_| eps_loss_at(mix, &at, &s, rng)).sum();
+        let sum: f32 = (0..rounds)
+            .map(|_| {
+                let (t, z) = draw_noise(2, b, rng);
+                eps_loss_with(mix, &at, &s, &t, &z)
+            })
+            .sum();
         sum / rounds as f32
     }
 
@@ -547,7 +580,7 @@ mod tests {
             weights: vec![1.0],
             std: f64::from(sd),
         };
-        let level = data_eps_loss(&mix, &data, &mut Rng::new(4));
+        let level = eps_levels(&mix, &data, &mut Rng::new(4)).data;
         // offsets along (1, 1)/√2 of length k·√2·sd
         let at = |k: f32| eps_loss_fixed(&mix, [m[0] + k * sd, m[1] + k * sd], &mut Rng::new(5));
         let (mode, one, two) = (at(0.0), at(1.0), at(2.0));
@@ -556,6 +589,48 @@ mod tests {
             "data {level} against {one} at a typical distance"
         );
         assert!(mode < 0.9 * level && two > 1.1 * level, "{mode} {two}");
+    }
+
+    /// The coverage of a Gaussian behaviour with its exact denoiser against its closed form:
+    /// per time, the ε-loss at a data action is A·α²s² ÷ (α²s² + σ²) and at an action d from
+    /// the mode (σ²α²‖d‖² + A·α⁴s⁴) ÷ (α²s² + σ²)², with E‖d‖² = A/3 + ‖m‖² over the box;
+    /// the ratio of their means over t ~ U[0.02, 0.98) is the coverage. Narrow data leave more
+    /// of the box out than broad data.
+    #[test]
+    fn coverage_is_the_closed_form_on_a_gaussian_behaviour() {
+        let m = [0.3f32, -0.2];
+        let expected = |sd: f64| {
+            let vp = VpSchedule::default();
+            let (a, s2) = (2.0, sd * sd);
+            let d2 = a / 3.0 + m.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>();
+            let n = 100_000;
+            let (mut data, mut uniform) = (0.0, 0.0);
+            for i in 0..n {
+                let t = 0.02 + 0.96 * (i as f64 + 0.5) / n as f64;
+                let (al, si) = (vp.alpha(t), vp.sigma(t));
+                let den = al * al * s2 + si * si;
+                data += a * al * al * s2 / den;
+                uniform += (si * si * al * al * d2 + a * al.powi(4) * s2 * s2) / (den * den);
+            }
+            uniform / data
+        };
+        let mut got = Vec::new();
+        for sd in [0.1f32, 0.4] {
+            let data = gaussian_data(m, sd, 20_000, &mut Rng::new(3));
+            let mix = GaussianMixture {
+                means: vec![m.iter().map(|v| f64::from(*v)).collect()],
+                weights: vec![1.0],
+                std: f64::from(sd),
+            };
+            let c = eps_levels(&mix, &data, &mut Rng::new(4)).coverage();
+            let want = expected(f64::from(sd));
+            assert!(
+                (f64::from(c) / want - 1.0).abs() < 0.05,
+                "sd {sd}: coverage {c}, closed form {want}"
+            );
+            got.push(c);
+        }
+        assert!(got[0] > 2.0 * got[1] && got[1] > 1.0, "{got:?}");
     }
 
     /// The policy's passes on two halves of the batch against the whole batch's: same loss,
