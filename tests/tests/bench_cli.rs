@@ -199,6 +199,13 @@ fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redo
             let server = r["server_p50_us"].as_f64().unwrap_or(f64::NAN);
             assert!(server > 0.0 && server <= round_trip, "{r}");
             let policy = r["policy"].as_str().unwrap_or_default().to_owned();
+            // SRPO's β from the data's coverage, at most 1, as its model file records it
+            let beta = r["beta"].as_f64();
+            if policy == "srpo" {
+                assert!(beta.is_some_and(|b| b > 0.0 && b <= 1.0), "{r}");
+            } else {
+                assert!(r["beta"].is_null(), "{r}");
+            }
             (policy, r["seed"].as_u64().unwrap_or(u64::MAX))
         })
         .collect();
@@ -236,7 +243,8 @@ fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redo
         md.contains("| idql | 1 |")
             && md.contains("(shared)")
             && md.contains("Server time per request against SRPO's: ")
-            && md.contains(" idql "),
+            && md.contains(" idql ")
+            && md.contains("SRPO's β, as its model files record it"),
         "{md}"
     );
     let png = std::fs::read(out.path().join("quality.png")).unwrap_or_else(|e| panic!("{e}"));

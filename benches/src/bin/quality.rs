@@ -48,8 +48,8 @@ const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
 /// Output: OUT/report.md (a table per policy: mean ± std over seeds of the per-seed mean
 /// return, the normalized score, the per-step latency through the server, training seconds),
 /// OUT/report.json (one row per policy and seed: dataset, policy, seed, return_mean,
-/// return_std, normalized_score, train_s, latency_p50_us) and OUT/quality.png (one bar per
-/// policy, error bars over seeds).
+/// return_std, normalized_score, train_s, latency_p50_us, server_p50_us, and beta: SRPO's β,
+/// null for the others) and OUT/quality.png (one bar per policy, error bars over seeds).
 #[derive(Debug, Parser)]
 #[command(name = "srpo-quality", version, long_about)]
 struct Cli {
@@ -146,6 +146,8 @@ struct Row {
     seed: u64,
     eval: Eval,
     train_s: f64,
+    /// SRPO's β as its model file records it (`srpo.beta`); none for the other policies.
+    beta: Option<f64>,
 }
 
 struct Ctx<'a> {
@@ -527,6 +529,7 @@ fn run(cli: &Cli) -> Result<()> {
                 seed,
                 eval,
                 train_s: shared_total + secs,
+                beta: recorded_beta(&report, &dir.join("train.json"))?,
             });
         }
     }
@@ -541,9 +544,32 @@ fn run(cli: &Cli) -> Result<()> {
             seed: 0,
             eval,
             train_s: shared_total,
+            beta: None,
         });
     }
     report(&ctx, &rows, &shared_s, &policy_s, started.elapsed())
+}
+
+/// `srpo.beta` of the last model file a trainer's report lists (the default β follows from
+/// the data, so the report says what it was); none when the file records no β.
+fn recorded_beta(report: &Value, record: &Path) -> Result<Option<f64>> {
+    let Some(path) = report["versions"]
+        .as_array()
+        .and_then(|v| v.last())
+        .and_then(|v| v["path"].as_str())
+    else {
+        bail!("{} lists no model file", record.display());
+    };
+    let model = ModelFile::read(path).with_context(|| format!("reading {path}"))?;
+    model
+        .info
+        .extra
+        .get("srpo.beta")
+        .map(|b| {
+            b.parse()
+                .with_context(|| format!("{path}: srpo.beta is {b:?}, not a number"))
+        })
+        .transpose()
 }
 
 /// Mean and (population) standard deviation.
@@ -577,6 +603,7 @@ fn report(
                 "train_s": r.train_s,
                 "latency_p50_us": r.eval.latency_p50_us,
                 "server_p50_us": r.eval.server_p50_us,
+                "beta": r.beta,
             })
         })
         .collect();
@@ -655,6 +682,17 @@ fn report(
         });
     }
     md.push_str(&server_ratios(&servers));
+    let betas: Vec<String> = rows
+        .iter()
+        .filter_map(|r| r.beta.map(|b| format!("{b:.4} (seed {})", r.seed)))
+        .collect();
+    if !betas.is_empty() {
+        md.push_str(&format!(
+            "\nSRPO's β, as its model files record it (by default from the data's coverage of \
+             the action box, docs/TRAINING.md): {}.\n",
+            betas.join(", ")
+        ));
+    }
     md.push_str("\nWall time per stage (seconds): ");
     let mut parts: Vec<String> = shared_s
         .iter()
