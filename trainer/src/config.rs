@@ -140,8 +140,8 @@ const BETA_TABLE: &[(&str, f32)] = &[
 pub const DEFAULT_BETA: f32 = 0.05;
 
 /// The largest β [`beta_from_coverage`] gives. Data whose actions fill the action box at
-/// every state (coverage near 1) would otherwise get an unbounded β; beyond this one the
-/// policy would be the critic's argmax alone, which no data set here was measured at.
+/// every state (coverage near 1) would otherwise get an unbounded β, a policy that follows
+/// the critic alone; on random Pendulum actions β 3 returned what β 1 did.
 pub const COVERAGE_BETA_MAX: f32 = 1.0;
 
 /// β of the default outside AntMaze, where ∇ₐQ is divided by its batch RMS
