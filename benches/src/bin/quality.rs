@@ -318,13 +318,7 @@ impl Ctx<'_> {
             drop(client);
             return self.gym_episodes(service);
         }
-        let model = newest_model(models)?;
-        let scale: f32 = match model.info.extra.get(ACTION_SCALE_KEY) {
-            Some(v) => v
-                .parse()
-                .map_err(|e| anyhow!("model metadata {ACTION_SCALE_KEY}: {e}"))?,
-            None => 1.0,
-        };
+        let scale = meta_number(&newest_model(models)?, ACTION_SCALE_KEY)?.unwrap_or(1.0) as f32;
         let mut times = StepTimes::new();
         let (mean, std) = pendulum_episodes(&mut client, self.cli.episodes, scale, &mut times)?;
         Ok(Eval {
@@ -422,6 +416,19 @@ fn newest_model(dir: &Path) -> Result<ModelFile> {
         .pop()
         .ok_or_else(|| anyhow!("{} holds no model file", dir.display()))?;
     ModelFile::read(&path).with_context(|| format!("reading {}", path.display()))
+}
+
+/// A number in a model file's metadata, if the file has `key`.
+fn meta_number(model: &ModelFile, key: &str) -> Result<Option<f64>> {
+    model
+        .info
+        .extra
+        .get(key)
+        .map(|v| {
+            v.parse()
+                .map_err(|e| anyhow!("model metadata {key} = {v:?}: {e}"))
+        })
+        .transpose()
 }
 
 /// Seconds the report says a stage took to train, over every invocation that trained it (what
@@ -529,7 +536,7 @@ fn run(cli: &Cli) -> Result<()> {
                 seed,
                 eval,
                 train_s: shared_total + secs,
-                beta: recorded_beta(&report, &dir.join("train.json"))?,
+                beta: recorded_beta(&dir)?,
             });
         }
     }
@@ -550,26 +557,10 @@ fn run(cli: &Cli) -> Result<()> {
     report(&ctx, &rows, &shared_s, &policy_s, started.elapsed())
 }
 
-/// `srpo.beta` of the last model file a trainer's report lists (the default β follows from
-/// the data, so the report says what it was); none when the file records no β.
-fn recorded_beta(report: &Value, record: &Path) -> Result<Option<f64>> {
-    let Some(path) = report["versions"]
-        .as_array()
-        .and_then(|v| v.last())
-        .and_then(|v| v["path"].as_str())
-    else {
-        bail!("{} lists no model file", record.display());
-    };
-    let model = ModelFile::read(path).with_context(|| format!("reading {path}"))?;
-    model
-        .info
-        .extra
-        .get("srpo.beta")
-        .map(|b| {
-            b.parse()
-                .with_context(|| format!("{path}: srpo.beta is {b:?}, not a number"))
-        })
-        .transpose()
+/// `srpo.beta` of the newest model file in a run's directory (the default β follows from the
+/// data, so the report says what it was); none when the file records no β.
+fn recorded_beta(dir: &Path) -> Result<Option<f64>> {
+    meta_number(&newest_model(dir)?, "srpo.beta")
 }
 
 /// Mean and (population) standard deviation.
