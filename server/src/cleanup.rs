@@ -2,7 +2,10 @@
 //! one's files: 0.6–2.5 ms with ten nodes (measured, docs/BENCHMARKS.md), during which a serving
 //! thread that ran it answered nothing, so every 250 ms the requests that arrived meanwhile
 //! waited. A dead node's slots live in shared memory built for other processes to clean
-//! concurrently, so a thread of ours does it as well as the serving thread did.
+//! concurrently, so a thread of ours does it as well as the serving thread did. It also removes
+//! what iceoryx2's cleanup never finishes ([`srpo_wire::leftovers`]): unsized shared memory,
+//! on which that cleanup would wait forever (and no dead client would get its slot back after),
+//! and half-removed nodes, which would pile up with every crash-looping client.
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -24,7 +27,7 @@ pub fn start(
     every: Duration,
     stop: Arc<AtomicBool>,
 ) -> Option<JoinHandle<()>> {
-    let known = clean(&config, &HashSet::new());
+    let known = clean(&config, &Seen::default());
     std::thread::Builder::new()
         .name("srpo-cleanup".into())
         .spawn(move || run(&config, every, &stop, known))
@@ -34,15 +37,8 @@ pub fn start(
         .ok()
 }
 
-/// The thread's loop; `known` are the nodes already reported dead: one that died inside
-/// another's cleanup stays listed as dead however often it is cleaned (docs/RELIABILITY.md),
-/// so only a new one is news.
-fn run(
-    config: &iceoryx2::config::Config,
-    every: Duration,
-    stop: &AtomicBool,
-    mut known: HashSet<NodeId>,
-) {
+/// The thread's loop; `known` is what the last cleanup saw.
+fn run(config: &iceoryx2::config::Config, every: Duration, stop: &AtomicBool, mut known: Seen) {
     let mut next = Instant::now() + every;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
@@ -55,14 +51,31 @@ fn run(
     }
 }
 
-/// One cleanup; returns the nodes seen dead in it.
-fn clean(config: &iceoryx2::config::Config, known: &HashSet<NodeId>) -> HashSet<NodeId> {
+/// What one cleanup saw, for the next.
+#[derive(Debug, Default)]
+struct Seen {
+    /// Nodes listed dead: only a new one is news (one iceoryx2 cannot finish stays listed until
+    /// its files are removed).
+    dead: HashSet<NodeId>,
+    /// Incomplete nodes whose creator is gone, by id: removed when the next cleanup finds them
+    /// so still, so that a cleanup another process is in the middle of is left to finish.
+    orphans: HashSet<u128>,
+    /// Orphans whose removal failed (logged once; not tried again).
+    stuck: HashSet<u128>,
+}
+
+/// One cleanup; returns what it saw.
+fn clean(config: &iceoryx2::config::Config, known: &Seen) -> Seen {
     let mut dead = HashSet::new();
     let (mut new, mut failed) = (0usize, 0usize);
+    let mut emptied = remove_unsized(config);
     let listed = Node::<ipc::Service>::list(config, |state| {
         if let NodeState::Dead(node) = state {
             let id = *node.id();
-            new += usize::from(!known.contains(&id));
+            new += usize::from(!known.dead.contains(&id));
+            // again right before: the node may have died since the look above, and its
+            // cleanup would hang on what it left unsized
+            emptied += remove_unsized(config);
             // without waiting: a node another process is cleaning is that one's to finish,
             // and if it dies doing so, the next round takes over
             match node.try_remove_stale_resources() {
@@ -78,10 +91,85 @@ fn clean(config: &iceoryx2::config::Config, known: &HashSet<NodeId>) -> HashSet<
     if let Err(e) = listed {
         tracing::debug!(error = ?e, "could not list every node; the next cleanup tries again");
     }
+    if emptied > 0 {
+        tracing::info!(
+            emptied,
+            "removed shared memory that dead processes left unsized"
+        );
+    }
     if new > 0 {
         tracing::info!(new, failed, "removed dead nodes");
     } else if !dead.is_empty() {
         tracing::debug!(nodes = dead.len(), failed, "dead nodes cleaned again");
     }
-    dead
+    let (orphans, stuck) = remove_orphans(config, known);
+    Seen {
+        dead,
+        orphans,
+        stuck,
+    }
+}
+
+/// Removes the domain's unsized shared memory that names a gone process's port
+/// ([`srpo_wire::leftovers`]): iceoryx2's cleanup would wait for it forever. Returns how many.
+fn remove_unsized(config: &iceoryx2::config::Config) -> usize {
+    let segments = match srpo_wire::leftovers::unsized_segments(config) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::debug!(error = %e, "could not read the shared memory directory");
+            return 0;
+        }
+    };
+    let mut removed = 0;
+    for s in segments.iter().filter(|s| s.orphaned()) {
+        match std::fs::remove_file(&s.path) {
+            Ok(()) => removed += 1,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                tracing::warn!(path = %s.path.display(), error = %e, "could not remove unsized shared memory; the dead-node cleanup will wait for it");
+            }
+        }
+    }
+    removed
+}
+
+/// Removes the files of the incomplete nodes whose creator is gone that the last cleanup saw
+/// so too; returns the orphans left and the ones that cannot be removed.
+fn remove_orphans(
+    config: &iceoryx2::config::Config,
+    known: &Seen,
+) -> (HashSet<u128>, HashSet<u128>) {
+    let mut stuck = known.stuck.clone();
+    let nodes = match srpo_wire::leftovers::nodes(config) {
+        Ok(n) => n,
+        Err(e) => {
+            tracing::debug!(error = %e, "could not read the node directory; the next cleanup tries again");
+            return (HashSet::new(), stuck);
+        }
+    };
+    let mut orphans = HashSet::new();
+    let mut removed = 0usize;
+    let candidates = nodes
+        .iter()
+        .filter(|n| n.incomplete() && !known.stuck.contains(&n.id) && !n.creator_exists());
+    for node in candidates {
+        if !known.orphans.contains(&node.id) {
+            orphans.insert(node.id);
+            continue;
+        }
+        match node.remove() {
+            Ok(()) => removed += 1,
+            Err(e) => {
+                tracing::warn!(node = node.id, error = %e, "could not remove a dead node's leftover files; not trying again");
+                stuck.insert(node.id);
+            }
+        }
+    }
+    if removed > 0 {
+        tracing::info!(
+            removed,
+            "removed nodes that iceoryx2's cleanup left half removed"
+        );
+    }
+    (orphans, stuck)
 }

@@ -94,6 +94,11 @@ fn killed_clients_servers_and_trainers_lose_nothing() {
     // every killed client's slot back, whatever the instant of the kill (half of them within
     // the first 40 ms: start-up and connect)
     assert_eq!(u(&r, "clients_registered_after"), u(&r, "clients_alive"));
+    // and nothing left that iceoryx2's own cleanup never finishes (half-removed nodes, unsized
+    // shared memory: srpo_wire::leftovers)
+    for key in ["leftover_nodes", "leftover_node_files", "leftover_unsized"] {
+        assert_eq!(r[key].as_array().map(Vec::len), Some(0), "{key}: {r}");
+    }
     assert_eq!(
         u(&r, "killed_before_connected") + u(&r, "killed_after_connected"),
         30

@@ -1,6 +1,7 @@
 //! `srpo-server` as a child process, real clients, real shared memory, one iceoryx2 domain per
 //! test.
 
+use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -240,6 +241,98 @@ fn a_killed_client_does_not_disturb_the_others_and_is_cleaned_up() {
         std::thread::sleep(Duration::from_millis(50));
     }
     assert_eq!(clients, 1, "dead client still registered");
+}
+
+/// A client killed between creating a shared-memory connection and sizing it leaves an empty
+/// one, and iceoryx2 0.10's cleanup of that client waits for it to be sized forever
+/// (docs/RELIABILITY.md): the server's cleanup thread hung, no later dead client got its slot
+/// back, and SIGTERM never finished. The kill's instant is a few microseconds wide, so the test
+/// leaves the empty connection itself, next to the client's real ones, then kills the client.
+#[test]
+fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
+    let env = IoxEnv::new("unsized");
+    let (dir, file) = model_dir(12);
+    let log = logs();
+    let mut server = start_server(
+        &env,
+        dir.path(),
+        "t/us",
+        "block",
+        &log.path().join("server.log"),
+    );
+    let mut observer = PolicyClient::connect("t/us", &env.client_options(WaitMode::Block))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let mut doomed = Proc::spawn(
+        "doomed client",
+        check_client(&env, "t/us", &file, 10_000_000, 13, "block"),
+        &log.path().join("doomed.log"),
+    );
+    let deadline = Instant::now() + HANG;
+    while observer.status().map(|s| s.clients).unwrap_or(0) < 2 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // one of the doomed client's connections, its port's id (which holds its pid) kept and the
+    // peer's changed: a connection nobody sized
+    let prefix = format!("srpo_{}_", env.domain);
+    let pid_of = |id: u128| ((id >> 64) & 0xffff_ffff) as u32;
+    let template = std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .find(|n| {
+            n.starts_with(&prefix)
+                && n.ends_with(".connection")
+                && n.split(['_', '.'])
+                    .filter_map(|t| t.parse::<u128>().ok())
+                    .any(|id| pid_of(id) == doomed.child.id())
+        })
+        .unwrap_or_else(|| panic!("no connection of the doomed client in /dev/shm"));
+    // `…_SENDER_RECEIVER.connection`: change the peer's id (+1 moves its clock, not its pid)
+    let mut parts: Vec<String> = template
+        .trim_end_matches(".connection")
+        .split('_')
+        .map(String::from)
+        .collect();
+    let n = parts.len();
+    let client_is_sender = parts[n - 2]
+        .parse::<u128>()
+        .is_ok_and(|id| pid_of(id) == doomed.child.id());
+    let peer = if client_is_sender { n - 1 } else { n - 2 };
+    let id: u128 = parts[peer]
+        .parse()
+        .unwrap_or_else(|e| panic!("{template}: {e}"));
+    parts[peer] = (id + 1).to_string();
+    let fake_peer = format!("{}.connection", parts.join("_"));
+    let empty = std::path::Path::new("/dev/shm").join(fake_peer);
+    std::fs::File::create(&empty).unwrap_or_else(|e| panic!("{empty:?}: {e}"));
+    std::fs::set_permissions(&empty, std::fs::Permissions::from_mode(0o200))
+        .unwrap_or_else(|e| panic!("{e}"));
+    doomed.kill9();
+
+    let deadline = Instant::now() + HANG;
+    let mut clients = u64::MAX;
+    while Instant::now() < deadline {
+        clients = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
+        if clients == 1 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let server_log = || std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
+    assert_eq!(
+        clients,
+        1,
+        "dead client still registered; server log:\n{}",
+        server_log()
+    );
+    assert!(!empty.exists(), "{empty:?} left");
+    drop(observer);
+    assert!(
+        server.terminate(HANG),
+        "no clean exit on SIGTERM:\n{}",
+        server_log()
+    );
 }
 
 #[test]

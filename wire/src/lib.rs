@@ -23,6 +23,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use iceoryx2::prelude::*;
 
 pub mod doorbell;
+pub mod leftovers;
 pub mod stream;
 pub use doorbell::{Doorbell, DoorbellNames, RingError, Ringer};
 pub use stream::{

@@ -161,6 +161,14 @@ struct Ctx<'a> {
     services: u32,
 }
 
+impl Drop for Ctx<'_> {
+    /// The servers it started are stopped by now; iceoryx2 keeps a domain's management
+    /// segment in /dev/shm after its last process, one per invocation otherwise.
+    fn drop(&mut self) {
+        srpo_tests::procs::remove_shm_leftovers(&self.domain);
+    }
+}
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     if let Err(e) =

@@ -38,11 +38,16 @@ pub struct FaultReport {
     /// Of which killed while sending requests.
     pub killed_after_connected: u32,
     /// The domain's iceoryx2 nodes that were not alive once the wait for the cleanup ended
-    /// (`dead`, `inaccessible` or `undefined`, with their id). Reported, not a failure: a
-    /// client killed while its own start-up cleaned another dead node leaves that node's
-    /// directory half removed, which iceoryx2 0.10 then lists as dead for good (its slots are
-    /// back; docs/RELIABILITY.md).
+    /// (`dead`, `inaccessible` or `undefined`, with their id): must be none.
     pub leftover_nodes: Vec<String>,
+    /// Nodes whose files were left half removed (`srpo_wire::leftovers`: details or monitor
+    /// missing, which no iceoryx2 cleanup finishes) once the wait ended: must be none.
+    pub leftover_node_files: Vec<String>,
+    /// The domain's unsized shared memory then (a dead-node cleanup would wait for it
+    /// forever): must be none.
+    pub leftover_unsized: Vec<String>,
+    /// Time from the last kill until nothing of the above was left, ms.
+    pub leftover_cleanup_ms: f64,
     /// Clients still registered after the server's dead-node cleanup (only the living: the
     /// good clients and the observer); must equal `clients_alive`.
     pub clients_registered_after: u64,
@@ -110,6 +115,29 @@ fn not_alive_nodes(rig: &Rig) -> Vec<String> {
         out.push(format!("listing failed: {e:?}"));
     }
     out
+}
+
+/// The domain's half-removed nodes and unsized shared memory, as text.
+fn leftovers(rig: &Rig) -> (Vec<String>, Vec<String>) {
+    let Ok(config) = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root())) else {
+        return (vec!["no iceoryx2 config for the domain".into()], Vec::new());
+    };
+    let nodes = match srpo_wire::leftovers::nodes(&config) {
+        Ok(n) => n
+            .into_iter()
+            .filter(srpo_wire::leftovers::NodeFiles::incomplete)
+            .map(|n| format!("{} details={} monitor={}", n.id, n.details, n.monitor))
+            .collect(),
+        Err(e) => vec![format!("node directory unreadable: {e}")],
+    };
+    let shm = match srpo_wire::leftovers::unsized_segments(&config) {
+        Ok(s) => s
+            .into_iter()
+            .map(|s| s.path.display().to_string())
+            .collect(),
+        Err(e) => vec![format!("/dev/shm unreadable: {e}")],
+    };
+    (nodes, shm)
 }
 
 /// The least count of the domain's files in /dev/shm over [`SHM_LOOK`], and on while it is
@@ -252,8 +280,20 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
     });
     r.clients_alive = alive;
     r.clients_registered_after = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
-    r.leftover_nodes = not_alive_nodes(rig);
     r.client_cleanup_ms = cleaned.map_or(f64::INFINITY, |d| d.as_secs_f64() * 1e3);
+    // the half-removed nodes go one cleanup after they are first seen (docs/RELIABILITY.md)
+    let leftovers = || {
+        let l = leftovers(rig);
+        (not_alive_nodes(rig), l.0, l.1)
+    };
+    let settled = time_until(srpo_tests::HANG, || {
+        let (a, b, c) = leftovers();
+        a.is_empty() && b.is_empty() && c.is_empty()
+    });
+    (r.leftover_nodes, r.leftover_node_files, r.leftover_unsized) = leftovers();
+    r.leftover_cleanup_ms = settled.map_or(f64::INFINITY, |d| {
+        (d + cleaned.unwrap_or_default()).as_secs_f64() * 1e3
+    });
 
     eprintln!("faults: {} server restarts", plan.server_restarts);
     for i in 0..plan.server_restarts {
@@ -350,6 +390,9 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
         && r.lost == 0
         && r.good.iter().all(|g| g.wrong == 0 && g.ok > 0)
         && r.clients_registered_after == r.clients_alive
+        && r.leftover_nodes.is_empty()
+        && r.leftover_node_files.is_empty()
+        && r.leftover_unsized.is_empty()
         && r.recovery_ms.iter().all(|m| m.is_finite())
         && r.broken_visible_files == 0
         && r.server_rejected_files == 0
