@@ -45,6 +45,15 @@ pub struct NodeFiles {
 }
 
 impl NodeFiles {
+    fn empty(id: u128) -> Self {
+        NodeFiles {
+            id,
+            details: false,
+            monitor: false,
+            paths: Vec::new(),
+        }
+    }
+
     /// Details or monitor missing: a node between them in its own creation or removal, or one
     /// that a kill left so for good.
     pub fn incomplete(&self) -> bool {
@@ -133,17 +142,6 @@ pub fn nodes(config: &Config) -> io::Result<Vec<NodeFiles>> {
         }
     }
     Ok(nodes.into_values().collect())
-}
-
-impl NodeFiles {
-    fn empty(id: u128) -> Self {
-        NodeFiles {
-            id,
-            details: false,
-            monitor: false,
-            paths: Vec::new(),
-        }
-    }
 }
 
 /// Whether the process whose iceoryx2 id (a node's or a port's: it holds the creator's pid) is
