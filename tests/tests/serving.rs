@@ -231,16 +231,26 @@ fn a_killed_client_does_not_disturb_the_others_and_is_cleaned_up() {
     let (ok, out) = survivor.finish(HANG);
     assert!(ok && out.contains("\"wrong\": 0"), "{out}");
     // only the observer is left once the server's periodic cleanup has run
+    assert_eq!(
+        wait_for_clients(&mut observer, 1),
+        1,
+        "dead client still registered"
+    );
+}
+
+/// Polls the server's status until it counts `n` clients (up to [`HANG`]); returns the last
+/// count (`u64::MAX` if no status came back).
+fn wait_for_clients(observer: &mut PolicyClient, n: u64) -> u64 {
     let deadline = Instant::now() + HANG;
     let mut clients = u64::MAX;
     while Instant::now() < deadline {
         clients = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
-        if clients == 1 {
+        if clients == n {
             break;
         }
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(20));
     }
-    assert_eq!(clients, 1, "dead client still registered");
+    clients
 }
 
 /// A client killed between creating a shared-memory connection and sizing it leaves an empty
@@ -267,10 +277,11 @@ fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
         check_client(&env, "t/us", &file, 10_000_000, 13, "block"),
         &log.path().join("doomed.log"),
     );
-    let deadline = Instant::now() + HANG;
-    while observer.status().map(|s| s.clients).unwrap_or(0) < 2 && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    assert_eq!(
+        wait_for_clients(&mut observer, 2),
+        2,
+        "the client never connected"
+    );
     // one of the doomed client's connections, its port's id (which holds its pid) kept and the
     // peer's changed: a connection nobody sized
     let prefix = format!("srpo_{}_", env.domain);
@@ -310,15 +321,7 @@ fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
         .unwrap_or_else(|e| panic!("{e}"));
     doomed.kill9();
 
-    let deadline = Instant::now() + HANG;
-    let mut clients = u64::MAX;
-    while Instant::now() < deadline {
-        clients = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
-        if clients == 1 {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let clients = wait_for_clients(&mut observer, 1);
     let server_log = || std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
     assert_eq!(
         clients,

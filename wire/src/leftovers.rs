@@ -219,14 +219,27 @@ mod tests {
         (root, config)
     }
 
-    #[test]
-    fn a_live_node_is_complete_and_its_creator_exists() {
-        let (_root, config) = domain("nodefiles1");
+    /// A domain with one live node in it, and what [`nodes`] finds.
+    fn one_node(
+        tag: &str,
+    ) -> (
+        tempfile::TempDir,
+        Config,
+        Node<ipc::Service>,
+        Vec<NodeFiles>,
+    ) {
+        let (root, config) = domain(tag);
         let node = NodeBuilder::new()
             .config(&config)
             .create::<ipc::Service>()
             .unwrap_or_else(|e| panic!("{e:?}"));
         let found = nodes(&config).unwrap_or_else(|e| panic!("{e}"));
+        (root, config, node, found)
+    }
+
+    #[test]
+    fn a_live_node_is_complete_and_its_creator_exists() {
+        let (_root, config, node, found) = one_node("nodefiles1");
         assert_eq!(found.len(), 1, "{found:?}");
         assert_eq!(found[0].id, node.id().value());
         assert!(!found[0].incomplete(), "{found:?}");
@@ -241,12 +254,7 @@ mod tests {
 
     #[test]
     fn a_node_without_its_details_is_incomplete_and_removable() {
-        let (_root, config) = domain("nodefiles2");
-        let node = NodeBuilder::new()
-            .config(&config)
-            .create::<ipc::Service>()
-            .unwrap_or_else(|e| panic!("{e:?}"));
-        let found = nodes(&config).unwrap_or_else(|e| panic!("{e}"));
+        let (_root, config, node, found) = one_node("nodefiles2");
         let dir = found[0]
             .paths
             .iter()
