@@ -12,6 +12,7 @@ use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 use srpo_policy::Policy;
 use srpo_tests::procs::{IoxEnv, Proc, start_server};
 use srpo_tests::{HANG, hopper_dir};
+use srpo_wire::leftovers::creator_pid;
 
 /// A model directory holding the hopper fixture as version `version`; returns (dir, file).
 fn model_dir(version: u64) -> (tempfile::TempDir, PathBuf) {
@@ -285,7 +286,7 @@ fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
     // one of the doomed client's connections, its port's id (which holds its pid) kept and the
     // peer's changed: a connection nobody sized
     let prefix = format!("srpo_{}_", env.domain);
-    let pid_of = |id: u128| ((id >> 64) & 0xffff_ffff) as u32;
+    let doomed_pid = doomed.child.id() as i32;
     let template = std::fs::read_dir("/dev/shm")
         .into_iter()
         .flatten()
@@ -296,7 +297,7 @@ fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
                 && n.ends_with(".connection")
                 && n.split(['_', '.'])
                     .filter_map(|t| t.parse::<u128>().ok())
-                    .any(|id| pid_of(id) == doomed.child.id())
+                    .any(|id| creator_pid(id) == doomed_pid)
         })
         .unwrap_or_else(|| panic!("no connection of the doomed client in /dev/shm"));
     // `…_SENDER_RECEIVER.connection`: change the peer's id (+1 moves its clock, not its pid)
@@ -308,7 +309,7 @@ fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
     let n = parts.len();
     let client_is_sender = parts[n - 2]
         .parse::<u128>()
-        .is_ok_and(|id| pid_of(id) == doomed.child.id());
+        .is_ok_and(|id| creator_pid(id) == doomed_pid);
     let peer = if client_is_sender { n - 1 } else { n - 2 };
     let id: u128 = parts[peer]
         .parse()

@@ -144,13 +144,16 @@ pub fn nodes(config: &Config) -> io::Result<Vec<NodeFiles>> {
     Ok(nodes.into_values().collect())
 }
 
-/// Whether the process whose iceoryx2 id (a node's or a port's: it holds the creator's pid) is
-/// `id` still exists. Linux: a look at `/proc/PID`, so a zombie and a process of another user
-/// count as existing. A process in another PID namespace than ours cannot be told from a gone
-/// one.
+/// The pid an iceoryx2 id (a node's or a port's) was made by: its `UniqueSystemId` holds it.
+pub fn creator_pid(id: u128) -> i32 {
+    UniqueSystemId::from(id).pid().value()
+}
+
+/// Whether the process whose iceoryx2 id is `id` ([`creator_pid`]) still exists. Linux: a look
+/// at `/proc/PID`, so a zombie and a process of another user count as existing. A process in
+/// another PID namespace than ours cannot be told from a gone one.
 pub fn creator_exists(id: u128) -> bool {
-    let pid = UniqueSystemId::from(id).pid().value();
-    Path::new(&format!("/proc/{pid}")).exists()
+    Path::new(&format!("/proc/{}", creator_pid(id))).exists()
 }
 
 /// Where POSIX shared memory lives on Linux.
@@ -287,7 +290,7 @@ mod tests {
             .unwrap_or_else(|e| panic!("{e}"));
         let gone = child.id();
         child.wait().unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(UniqueSystemId::from(id_of(gone)).pid().value(), gone as i32);
+        assert_eq!(creator_pid(id_of(gone)), gone as i32);
         assert!(!creator_exists(id_of(gone)));
         assert!(creator_exists(id_of(std::process::id())));
 

@@ -94,50 +94,67 @@ pub struct FaultReport {
     pub pass: bool,
 }
 
-/// The domain's nodes that are not alive, as `state id`.
-fn not_alive_nodes(rig: &Rig) -> Vec<String> {
-    use iceoryx2::node::NodeView;
-    use iceoryx2::prelude::*;
-    let Ok(config) = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root())) else {
-        return vec!["no iceoryx2 config for the domain".into()];
-    };
-    let mut out = Vec::new();
-    let listed = Node::<ipc::Service>::list(&config, |state| {
-        match state {
-            NodeState::Alive(_) => {}
-            NodeState::Dead(v) => out.push(format!("dead {}", v.id())),
-            NodeState::Inaccessible(id) => out.push(format!("inaccessible {id}")),
-            NodeState::Undefined(id) => out.push(format!("undefined {id}")),
-        }
-        CallbackProgression::Continue
-    });
-    if let Err(e) = listed {
-        out.push(format!("listing failed: {e:?}"));
-    }
-    out
+/// What the dead-node cleanup should have left of the domain: none of any.
+#[derive(Debug, Default)]
+struct Leftovers {
+    /// Nodes not alive, as `state id`.
+    nodes: Vec<String>,
+    /// Half-removed nodes' files.
+    node_files: Vec<String>,
+    /// Unsized shared memory.
+    unsized_shm: Vec<String>,
 }
 
-/// The domain's half-removed nodes and unsized shared memory, as text.
-fn leftovers(rig: &Rig) -> (Vec<String>, Vec<String>) {
-    let Ok(config) = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root())) else {
-        return (vec!["no iceoryx2 config for the domain".into()], Vec::new());
-    };
-    let nodes = match srpo_wire::leftovers::nodes(&config) {
-        Ok(n) => n
-            .into_iter()
-            .filter(srpo_wire::leftovers::NodeFiles::incomplete)
-            .map(|n| format!("{} details={} monitor={}", n.id, n.details, n.monitor))
-            .collect(),
-        Err(e) => vec![format!("node directory unreadable: {e}")],
-    };
-    let shm = match srpo_wire::leftovers::unsized_segments(&config) {
-        Ok(s) => s
-            .into_iter()
-            .map(|s| s.path.display().to_string())
-            .collect(),
-        Err(e) => vec![format!("/dev/shm unreadable: {e}")],
-    };
-    (nodes, shm)
+impl Leftovers {
+    fn of(rig: &Rig) -> Self {
+        use iceoryx2::node::NodeView;
+        use iceoryx2::prelude::*;
+        use srpo_wire::leftovers::{NodeFiles, nodes, unsized_segments};
+        let Ok(config) = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root()))
+        else {
+            return Leftovers {
+                nodes: vec!["no iceoryx2 config for the domain".into()],
+                ..Leftovers::default()
+            };
+        };
+        let mut listed_nodes = Vec::new();
+        let listed = Node::<ipc::Service>::list(&config, |state| {
+            match state {
+                NodeState::Alive(_) => {}
+                NodeState::Dead(v) => listed_nodes.push(format!("dead {}", v.id())),
+                NodeState::Inaccessible(id) => listed_nodes.push(format!("inaccessible {id}")),
+                NodeState::Undefined(id) => listed_nodes.push(format!("undefined {id}")),
+            }
+            CallbackProgression::Continue
+        });
+        if let Err(e) = listed {
+            listed_nodes.push(format!("listing failed: {e:?}"));
+        }
+        let node_files = match nodes(&config) {
+            Ok(n) => n
+                .into_iter()
+                .filter(NodeFiles::incomplete)
+                .map(|n| format!("{} details={} monitor={}", n.id, n.details, n.monitor))
+                .collect(),
+            Err(e) => vec![format!("node directory unreadable: {e}")],
+        };
+        let unsized_shm = match unsized_segments(&config) {
+            Ok(s) => s
+                .into_iter()
+                .map(|s| s.path.display().to_string())
+                .collect(),
+            Err(e) => vec![format!("/dev/shm unreadable: {e}")],
+        };
+        Leftovers {
+            nodes: listed_nodes,
+            node_files,
+            unsized_shm,
+        }
+    }
+
+    fn is_empty(&self) -> bool {
+        self.nodes.is_empty() && self.node_files.is_empty() && self.unsized_shm.is_empty()
+    }
 }
 
 /// The least count of the domain's files in /dev/shm over [`SHM_LOOK`], and on while it is
@@ -282,15 +299,10 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
     r.clients_registered_after = observer.status().map(|s| s.clients).unwrap_or(u64::MAX);
     r.client_cleanup_ms = cleaned.map_or(f64::INFINITY, |d| d.as_secs_f64() * 1e3);
     // the half-removed nodes go one cleanup after they are first seen (docs/RELIABILITY.md)
-    let leftovers = || {
-        let l = leftovers(rig);
-        (not_alive_nodes(rig), l.0, l.1)
-    };
-    let settled = time_until(srpo_tests::HANG, || {
-        let (a, b, c) = leftovers();
-        a.is_empty() && b.is_empty() && c.is_empty()
-    });
-    (r.leftover_nodes, r.leftover_node_files, r.leftover_unsized) = leftovers();
+    let settled = time_until(srpo_tests::HANG, || Leftovers::of(rig).is_empty());
+    let left = Leftovers::of(rig);
+    (r.leftover_nodes, r.leftover_node_files, r.leftover_unsized) =
+        (left.nodes, left.node_files, left.unsized_shm);
     r.leftover_cleanup_ms = settled.map_or(f64::INFINITY, |d| {
         (d + cleaned.unwrap_or_default()).as_secs_f64() * 1e3
     });
