@@ -351,3 +351,50 @@ fn srpo_quality_stops_its_trainer_on_sigterm_and_keeps_the_snapshot() {
         snapshot.display()
     );
 }
+
+#[test]
+fn srpo_wakeups_times_every_kind_and_leaves_no_files_behind() {
+    let bin = cargo_bin("srpo-benches", "srpo-wakeups");
+    let child = Command::new(&bin)
+        .args(["--n", "50", "--rounds", "2", "--gap-us", "200"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("running srpo-wakeups: {e}"));
+    // its events and sockets are named after its pid
+    let tag = format!("wk{}r", child.id());
+    let run = child
+        .wait_with_output()
+        .unwrap_or_else(|e| panic!("srpo-wakeups: {e}"));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "srpo-wakeups failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for kind in ["doorbell", "iox-event", "iox-semaphore", "uds"] {
+        let row = stdout
+            .lines()
+            .find(|l| l.starts_with(&format!("| {kind} |")))
+            .unwrap_or_else(|| panic!("no {kind} row in\n{stdout}"));
+        let cells: Vec<f64> = row
+            .split('|')
+            .skip(2)
+            .take(4)
+            .map(|c| c.trim().parse().unwrap_or(f64::NAN))
+            .collect();
+        let [p50, p90, p99, cpu] = cells[..] else {
+            panic!("{row}")
+        };
+        assert!(p50 > 0.0 && p90 >= p50 && p99 >= p90 && cpu >= 0.0, "{row}");
+    }
+    let left: Vec<String> = ["/tmp", "/dev/shm"]
+        .iter()
+        .filter_map(|d| std::fs::read_dir(d).ok())
+        .flatten()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(&tag))
+        .collect();
+    assert!(left.is_empty(), "srpo-wakeups left {left:?}");
+}
