@@ -40,16 +40,21 @@ fn forward(c: &mut Criterion) {
     // per-observation cost of the batched form
     let mut rng = Rng(7);
     let w = random_policy(&[17, 256, 256, 6], &mut rng, false);
-    let p = Policy::new(&w);
-    let mut s = Scratch::for_policy(&p);
     let mut g = c.benchmark_group("forward_dirac_17x256x256x6_batch");
-    for n in [1usize, 2, 3, 4, 8, 16, 64] {
-        let obs = rng.vec(17 * n, 1.0);
-        let mut actions = vec![0.0f32; 6 * n];
-        g.throughput(criterion::Throughput::Elements(n as u64));
-        g.bench_function(format!("{}_n{n}", p.kernel()), |b| {
-            b.iter(|| p.act_batch_with(&mut s, black_box(&obs), black_box(&mut actions)))
-        });
+    for k in Kernel::available() {
+        let p = match Policy::with_kernel(&w, k) {
+            Ok(p) => p,
+            Err(e) => panic!("{e}"),
+        };
+        let mut s = Scratch::for_policy(&p);
+        for n in [1usize, 2, 3, 4, 8, 16, 64] {
+            let obs = rng.vec(17 * n, 1.0);
+            let mut actions = vec![0.0f32; 6 * n];
+            g.throughput(criterion::Throughput::Elements(n as u64));
+            g.bench_function(format!("{k}_n{n}"), |b| {
+                b.iter(|| p.act_batch_with(&mut s, black_box(&obs), black_box(&mut actions)))
+            });
+        }
     }
     g.finish();
 }
