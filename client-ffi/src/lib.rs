@@ -586,7 +586,10 @@ mod tests {
         let root = CString::new(dir.display().to_string()).unwrap_or_default();
         let mut opts = srpo_options_default();
         opts.connect_timeout_ns = 50_000_000;
-        opts.domain = c"ffitest".as_ptr();
+        // a domain of this process alone: its leftovers are removed below
+        let domain = format!("ffitest{}", std::process::id());
+        let domain_c = CString::new(domain.as_str()).unwrap_or_default();
+        opts.domain = domain_c.as_ptr();
         opts.iox_root = root.as_ptr();
         let mut out = std::ptr::null_mut();
         // SAFETY: valid strings and out pointer
@@ -594,6 +597,10 @@ mod tests {
         assert_eq!(code, SrpoCode::ServerGone, "{}", last_error());
         assert!(last_error().contains("nobody/here"), "{}", last_error());
         let _ = std::fs::remove_dir_all(dir);
+        // iceoryx2 keeps the domain's management segment after its last process
+        if let Ok(config) = srpo_wire::iceoryx_config(Some(&domain), None) {
+            let _ = srpo_wire::leftovers::remove_domain_shm(&config);
+        }
     }
 
     /// The header's constants are the wire's values.

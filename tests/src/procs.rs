@@ -195,15 +195,10 @@ pub fn open_fds(pid: u32) -> Option<usize> {
 }
 
 /// Removes `/dev/shm/srpo_<domain>_*`, the shared memory of an iceoryx2 domain (see
-/// `srpo_wire::iceoryx_config`). Call it only when no process of the domain runs.
+/// `srpo_wire::leftovers::remove_domain_shm`). Call it only when no process of the domain runs.
 pub fn remove_shm_leftovers(domain: &str) {
-    let prefix = format!("srpo_{domain}_");
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
-        for e in entries.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
+    if let Ok(config) = srpo_wire::iceoryx_config(Some(domain), None) {
+        let _ = srpo_wire::leftovers::remove_domain_shm(&config);
     }
 }
 

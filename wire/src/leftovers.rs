@@ -202,6 +202,24 @@ pub fn unsized_segments(config: &Config) -> io::Result<Vec<UnsizedSegment>> {
     Ok(out)
 }
 
+/// Removes every file of the domain `config` from `/dev/shm` (by its prefix), including the
+/// 16-byte management segment iceoryx2 keeps there after the domain's last process; how many
+/// it removed. Only for a domain with no process left: their shared memory goes too.
+pub fn remove_domain_shm(config: &Config) -> io::Result<usize> {
+    let prefix = config.global.prefix.as_bytes();
+    let mut removed = 0;
+    for entry in std::fs::read_dir(SHM_DIR)?.flatten() {
+        if entry.file_name().as_bytes().starts_with(prefix) {
+            match std::fs::remove_file(entry.path()) {
+                Ok(()) => removed += 1,
+                Err(e) if e.kind() == ErrorKind::NotFound => {}
+                Err(e) => return Err(e),
+            }
+        }
+    }
+    Ok(removed)
+}
+
 fn parse_id(name: &[u8]) -> Option<u128> {
     std::str::from_utf8(name).ok()?.parse().ok()
 }
@@ -215,22 +233,32 @@ mod tests {
     use super::*;
     use iceoryx2::prelude::*;
 
-    fn domain(tag: &str) -> (tempfile::TempDir, Config) {
-        let root = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    /// A test's private domain: its root directory, and its files in /dev/shm removed when
+    /// it is dropped (after the test's nodes, which the tuples below hold after it).
+    struct Root {
+        _dir: tempfile::TempDir,
+        config: Config,
+    }
+
+    impl Drop for Root {
+        fn drop(&mut self) {
+            let _ = remove_domain_shm(&self.config);
+        }
+    }
+
+    fn domain(tag: &str) -> (Root, Config) {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let config =
-            crate::iceoryx_config(Some(tag), Some(root.path())).unwrap_or_else(|e| panic!("{e}"));
+            crate::iceoryx_config(Some(tag), Some(dir.path())).unwrap_or_else(|e| panic!("{e}"));
+        let root = Root {
+            _dir: dir,
+            config: config.clone(),
+        };
         (root, config)
     }
 
     /// A domain with one live node in it, and what [`nodes`] finds.
-    fn one_node(
-        tag: &str,
-    ) -> (
-        tempfile::TempDir,
-        Config,
-        Node<ipc::Service>,
-        Vec<NodeFiles>,
-    ) {
+    fn one_node(tag: &str) -> (Root, Config, Node<ipc::Service>, Vec<NodeFiles>) {
         let (root, config) = domain(tag);
         let node = NodeBuilder::new()
             .config(&config)
@@ -253,6 +281,25 @@ mod tests {
         assert!(nodes(&other).unwrap_or_else(|e| panic!("{e}")).is_empty());
         drop(node);
         assert!(nodes(&config).unwrap_or_else(|e| panic!("{e}")).is_empty());
+    }
+
+    #[test]
+    fn a_domain_without_processes_leaves_shared_memory_that_can_be_removed() {
+        let (_root, config, node, _) = one_node("leftovers4");
+        drop(node);
+        let prefix = config.global.prefix.as_bytes().to_vec();
+        let ours = || {
+            std::fs::read_dir(SHM_DIR)
+                .into_iter()
+                .flatten()
+                .flatten()
+                .filter(|e| e.file_name().as_bytes().starts_with(&prefix))
+                .count()
+        };
+        assert!(ours() > 0, "iceoryx2 kept nothing in {SHM_DIR}");
+        let removed = remove_domain_shm(&config).unwrap_or_else(|e| panic!("{e}"));
+        assert!(removed > 0);
+        assert_eq!(ours(), 0);
     }
 
     #[test]
