@@ -42,6 +42,10 @@ static CHILDREN: Mutex<Vec<u32>> = Mutex::new(Vec::new());
 /// Set once a signal has started [`stop_children_on_signal`]'s handler.
 static STOPPING: AtomicBool = AtomicBool::new(false);
 
+/// What [`stop_children_on_signal`]'s handler removes before it exits: temporary directories
+/// and iceoryx2 domains (their `/dev/shm` files), which the exit skips the destructors of.
+static ON_SIGNAL_EXIT: Mutex<Vec<(PathBuf, String)>> = Mutex::new(Vec::new());
+
 /// How long a stopping binary waits for its children's own clean exits (a trainer's snapshot).
 const CHILDREN_GRACE: Duration = Duration::from_secs(30);
 
@@ -124,9 +128,26 @@ pub fn stop_children_on_signal(me: &'static str, hint: &'static str) -> Result<(
         while pids.iter().any(|&p| is_running(p)) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(20));
         }
+        let leftovers = ON_SIGNAL_EXIT
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        for (dir, domain) in leftovers.iter() {
+            let _ = std::fs::remove_dir_all(dir);
+            srpo_tests::procs::remove_shm_leftovers(domain);
+        }
         std::process::exit(130);
     })
     .map_err(|e| anyhow!("installing the signal handler: {e}"))
+}
+
+/// Has [`stop_children_on_signal`]'s handler remove `dir` (a temporary directory, which the
+/// exit would leave) and the `/dev/shm` files of the iceoryx2 domain `domain` before it exits,
+/// once the children are gone.
+pub fn remove_on_signal_exit(dir: &Path, domain: &str) {
+    ON_SIGNAL_EXIT
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .push((dir.to_path_buf(), domain.to_string()));
 }
 
 /// Blocks for good once a signal is stopping this process: the handler of

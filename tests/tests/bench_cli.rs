@@ -295,8 +295,12 @@ fn catches_sigterm(pid: u32) -> bool {
 fn srpo_quality_stops_its_trainer_on_sigterm_and_keeps_the_snapshot() {
     let out = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let log = out.path().join("quality.log");
+    // its temporary directories, which must go with it
+    let tmp = out.path().join("tmp");
+    std::fs::create_dir(&tmp).unwrap_or_else(|e| panic!("{e}"));
     let mut cmd = Command::new(cargo_bin("srpo-benches", "srpo-quality"));
-    cmd.args(["--builtin", "pendulum-medium", "--preset", "tiny"])
+    cmd.env("TMPDIR", &tmp)
+        .args(["--builtin", "pendulum-medium", "--preset", "tiny"])
         .args(["--seeds", "1", "--objectives", "srpo", "--samplers", ""])
         .arg("--train-bin")
         .arg(cargo_bin("srpo-train", "srpo-train"))
@@ -350,6 +354,12 @@ fn srpo_quality_stops_its_trainer_on_sigterm_and_keeps_the_snapshot() {
         "no snapshot at {}:\n{stderr}",
         snapshot.display()
     );
+    let left: Vec<_> = std::fs::read_dir(&tmp)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert!(left.is_empty(), "left in TMPDIR: {left:?}");
 }
 
 #[test]

@@ -26,7 +26,7 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
 use srpo_benches::{
-    StepTimes, new_hist, output, pendulum_episodes, server_bin, spawn, stop,
+    StepTimes, new_hist, output, pendulum_episodes, remove_on_signal_exit, server_bin, spawn, stop,
     stop_children_on_signal, wait_if_stopping,
 };
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
@@ -760,6 +760,7 @@ fn orchestrate(cli: &Cli) -> Result<()> {
         model,
         counter: 0,
     };
+    remove_on_signal_exit(ctx.dir.path(), &ctx.domain);
     let mut rows: Vec<Row> = variants
         .into_iter()
         .map(|variant| Row {

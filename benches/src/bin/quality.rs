@@ -15,8 +15,8 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::Parser;
 use serde_json::{Value, json};
 use srpo_benches::{
-    StepTimes, output, pendulum_episodes, server_bin, sibling_bin, spawn, stop,
-    stop_children_on_signal, wait_if_stopping,
+    StepTimes, output, pendulum_episodes, remove_on_signal_exit, server_bin, sibling_bin, spawn,
+    stop, stop_children_on_signal, wait_if_stopping,
 };
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::ModelFile;
@@ -495,6 +495,7 @@ fn run(cli: &Cli) -> Result<()> {
         domain: format!("quality{}", std::process::id()),
         services: 0,
     };
+    remove_on_signal_exit(ctx.iox_root.path(), &ctx.domain);
     let started = Instant::now();
 
     let shared = cli.out.join("shared");

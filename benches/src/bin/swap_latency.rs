@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
 use clap::Parser;
-use srpo_benches::{server_bin, spawn, stop, stop_children_on_signal};
+use srpo_benches::{remove_on_signal_exit, server_bin, spawn, stop, stop_children_on_signal};
 use srpo_client::{ClientOptions, PolicyClient, WaitMode};
 use srpo_model_format::{ModelFile, ModelInfo, default_file_name};
 
@@ -54,6 +54,7 @@ fn main() -> Result<()> {
     };
     write(1)?;
     let domain = format!("swap{}", std::process::id());
+    remove_on_signal_exit(dir.path(), &domain);
     let shm_domain = domain.clone();
     let root = dir.path().join("iox");
     let mut cmd = Command::new(&server_bin);
