@@ -30,7 +30,7 @@ use iceoryx2_cal::event::{
     Event, EventId, FileName, Listener, ListenerBuilder, ListenerWaitError, NamedConceptBuilder,
     Notifier, NotifierBuilder, SemaphoreShmBitSet, UnixDatagramShmBitSet,
 };
-use srpo_benches::{new_hist, spawn, stop, stop_children_on_signal};
+use srpo_benches::{new_hist, spawn, stop};
 use srpo_wire::{Doorbell, DoorbellNames, Ringer};
 
 /// Request and answer sizes of the `uds` kind: a request header with 17 observations, an
@@ -297,8 +297,7 @@ fn side(kind: Kind, name: &str, echo: bool) -> Result<Box<dyn Side>> {
 /// without a timeout (their timed waits poll), the sockets with one.
 fn echo(kind: &str, name: &str) -> Result<()> {
     let kind = Kind::from_str(kind, false).map_err(|e| anyhow!("--echo {kind}: {e}"))?;
-    static STOP: AtomicBool = AtomicBool::new(false);
-    ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed))
+    ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::Relaxed))
         .map_err(|e| anyhow!("installing the signal handler: {e}"))?;
     // a bench that died cannot end the round: leave with it
     let parent = std::os::unix::process::parent_id();
@@ -310,7 +309,7 @@ fn echo(kind: &str, name: &str) -> Result<()> {
     });
     let mut s = side(kind, name, true)?;
     let timeout = kind.timed().then_some(Duration::from_millis(20));
-    while !STOP.load(Ordering::Relaxed) {
+    while !INTERRUPTED.load(Ordering::Relaxed) {
         match s.sleep(timeout)? {
             Woke::Yes => s.wake()?,
             Woke::No => {}
@@ -357,6 +356,43 @@ struct Round {
 /// Round trips completed so far, for the watchdog (iceoryx2's semaphore waits have no timeout).
 static PROGRESS: AtomicU64 = AtomicU64::new(0);
 
+/// Set by SIGINT, SIGTERM or SIGHUP: the round ends after its current round trip and stops its
+/// echo, so both sides' events remove their files (an exit from the handler would skip that).
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// The round trips of one round on the bench's side `s` of an echo `echo_pid`.
+fn time_round(kind: Kind, s: &mut dyn Side, echo_pid: u32, n: u64, gap: Duration) -> Result<Round> {
+    // the first wake-up until the echo is listening (a doorbell not bound yet fails)
+    let deadline = Instant::now() + HANG;
+    while let Err(e) = s.wake() {
+        if Instant::now() > deadline {
+            return Err(e.context("the echo side never came up"));
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    sleep_for_answer(kind, s)?;
+    let cpu = || -> Result<u64> { Ok(cpu_ticks(std::process::id())? + cpu_ticks(echo_pid)?) };
+    let cpu0 = cpu()?;
+    let mut hist = new_hist();
+    let mut next = Instant::now() + gap;
+    for _ in 0..n {
+        if let Some(d) = next.checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+        next += gap;
+        let t = Instant::now();
+        s.wake()?;
+        sleep_for_answer(kind, s)?;
+        hist.saturating_record(t.elapsed().as_nanos() as u64);
+        PROGRESS.fetch_add(1, Ordering::Relaxed);
+        if INTERRUPTED.load(Ordering::Relaxed) {
+            bail!("interrupted");
+        }
+    }
+    let cpu_ticks = cpu()? - cpu0;
+    Ok(Round { hist, cpu_ticks })
+}
+
 /// One round of `kind`: `n` round trips, one every `gap`, after one untimed round trip that
 /// proves both sides are up.
 fn round(kind: Kind, name: &str, n: u64, gap: Duration) -> Result<Round> {
@@ -365,36 +401,12 @@ fn round(kind: Kind, name: &str, n: u64, gap: Duration) -> Result<Round> {
     cmd.args(["--echo", kind.name(), name]);
     let child = spawn(cmd)?;
     let echo_pid = child.id();
-    let result = (|| -> Result<Round> {
-        let mut s = side(kind, name, false)?;
-        // the first wake-up until the echo is listening (a doorbell not bound yet fails)
-        let deadline = Instant::now() + HANG;
-        while let Err(e) = s.wake() {
-            if Instant::now() > deadline {
-                return Err(e.context("the echo side never came up"));
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        sleep_for_answer(kind, s.as_mut())?;
-        let cpu = || -> Result<u64> { Ok(cpu_ticks(std::process::id())? + cpu_ticks(echo_pid)?) };
-        let cpu0 = cpu()?;
-        let mut hist = new_hist();
-        let mut next = Instant::now() + gap;
-        for _ in 0..n {
-            if let Some(d) = next.checked_duration_since(Instant::now()) {
-                std::thread::sleep(d);
-            }
-            next += gap;
-            let t = Instant::now();
-            s.wake()?;
-            sleep_for_answer(kind, s.as_mut())?;
-            hist.saturating_record(t.elapsed().as_nanos() as u64);
-            PROGRESS.fetch_add(1, Ordering::Relaxed);
-        }
-        let cpu_ticks = cpu()? - cpu0;
-        s.finish()?;
-        Ok(Round { hist, cpu_ticks })
-    })();
+    let result = side(kind, name, false).and_then(|mut s| {
+        let timed = time_round(kind, s.as_mut(), echo_pid, n, gap);
+        // also after an error: an echo that waits without a timeout ends only on this
+        let finished = s.finish();
+        timed.and_then(|r| finished.map(|()| r))
+    });
     stop(child);
     result.with_context(|| format!("{} round trips", kind.name()))
 }
@@ -425,7 +437,8 @@ fn main() -> Result<()> {
     if let [kind, name] = cli.echo.as_slice() {
         return echo(kind, name);
     }
-    stop_children_on_signal("srpo-wakeups", "")?;
+    ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::Relaxed))
+        .map_err(|e| anyhow!("installing the signal handler: {e}"))?;
     watchdog();
     let gap = Duration::from_micros(cli.gap_us);
     // per kind: all round trips, the p50 of each round, CPU ticks
@@ -437,7 +450,15 @@ fn main() -> Result<()> {
     for r in 0..cli.rounds {
         for (kind, total, p50s, ticks) in &mut all {
             let name = format!("wk{}r{r}{}", std::process::id(), kind.name());
-            let round = round(*kind, &name, cli.n, gap)?;
+            let round = match round(*kind, &name, cli.n, gap) {
+                Ok(r) => r,
+                // the round has stopped its echo and removed its files
+                Err(_) if INTERRUPTED.load(Ordering::Relaxed) => {
+                    eprintln!("srpo-wakeups: interrupted");
+                    std::process::exit(130);
+                }
+                Err(e) => return Err(e),
+            };
             p50s.push(us(&round.hist, 0.5));
             total.add(&round.hist)?;
             *ticks += round.cpu_ticks;
