@@ -8,7 +8,8 @@
 //!   diffusion samplers' networks);
 //! - [`gemm`]: the training GEMM, general strides, split over threads for large products;
 //! - [`elementwise`]: the activations and their derivatives, vectorised per kernel;
-//! - [`peak`]: the machine's FMA limit, measured, for reporting kernels as a share of it.
+//! - [`peak`]: the machine's FMA limit, measured, for reporting kernels as a share of it;
+//! - [`team`]: helper threads that take a share of one request's work beside the caller.
 //!
 //! All of the workspace's SIMD `unsafe` lives here.
 #![deny(missing_docs)]
@@ -20,5 +21,6 @@ pub mod matvec;
 pub mod panel;
 pub mod peak;
 mod simd;
+pub mod team;
 
 pub use kernel::{Kernel, KernelChoice, KernelUnavailable};

@@ -20,6 +20,5 @@ pub mod model;
 mod policy;
 pub mod schedule;
 pub mod select;
-mod team;
 
 pub use policy::{DiffusionPolicy, LearnedSampler, SampleError, SamplerConfig, SamplerKind};

@@ -14,7 +14,7 @@ use crate::dpm_solver::Plan;
 use crate::model::{ActionValue, EpsModel, PackedTwinQ};
 use crate::schedule::Ddpm;
 use crate::select;
-use crate::team::{Job, Team, lock};
+use srpo_compute::team::{Job, Team, lock};
 
 /// SfBC's softmax temperature on Q (spec §10.2).
 const SFBC_SCALE: f64 = 100.0;

@@ -1,20 +1,22 @@
-//! Helper threads that each run one chunk of a sampler's candidates per request, the caller
-//! running the first. Hand-off is a mutex and condvar per helper, so a request allocates
-//! nothing (a thread pool's job queue would, now and then) and an idle sampler costs no CPU.
+//! Helper threads that each run one share of a request's work (a sampler's candidates, a
+//! policy batch's rows), the caller running the first. Hand-off is a mutex and condvar per
+//! helper, so a request allocates nothing (a thread pool's job queue would, now and then), an
+//! idle team costs no CPU, and the serving thread works instead of waiting for a pool.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
 /// Work a helper thread runs once per request.
-pub(crate) trait Job: Send + 'static {
+pub trait Job: Send + 'static {
     /// Runs one request's share.
     fn run(&mut self);
 }
 
-/// A job panicked (a bug; the sampler reports it instead of hanging or dying).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) struct Panicked;
+/// A job panicked (a bug; the caller reports it instead of hanging or dying).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("a helper thread's job panicked")]
+pub struct Panicked;
 
 #[derive(Debug, Default)]
 struct Signal {
@@ -36,19 +38,19 @@ struct Helper {
 
 /// Jobs and the threads that run all but the first.
 #[derive(Debug)]
-pub(crate) struct Team<J: Job> {
+pub struct Team<J: Job> {
     jobs: Vec<Arc<Mutex<J>>>,
     helpers: Vec<Helper>,
 }
 
 /// A mutex whose holder panicked still holds plain buffers: keep using it.
-pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl<J: Job> Team<J> {
     /// Starts one helper thread for every job but the first.
-    pub(crate) fn new(jobs: Vec<J>, name: &str) -> std::io::Result<Self> {
+    pub fn new(jobs: Vec<J>, name: &str) -> std::io::Result<Self> {
         let jobs: Vec<Arc<Mutex<J>>> = jobs.into_iter().map(|j| Arc::new(Mutex::new(j))).collect();
         let mut helpers = Vec::new();
         for (i, job) in jobs.iter().enumerate().skip(1) {
@@ -67,13 +69,13 @@ impl<J: Job> Team<J> {
 
     /// The jobs, in order (the caller fills their inputs before [`Team::run`] and reads their
     /// outputs after).
-    pub(crate) fn jobs(&self) -> &[Arc<Mutex<J>>] {
+    pub fn jobs(&self) -> &[Arc<Mutex<J>>] {
         &self.jobs
     }
 
     /// Runs every job once: the first on the calling thread, the others on their helpers;
     /// returns when all are done.
-    pub(crate) fn run(&self) -> Result<(), Panicked> {
+    pub fn run(&self) -> Result<(), Panicked> {
         for h in &self.helpers {
             let (m, cv) = &*h.control;
             lock(m).job += 1;
