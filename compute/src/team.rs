@@ -1,11 +1,20 @@
 //! Helper threads that each run one share of a request's work (a sampler's candidates, a
-//! policy batch's rows), the caller running the first. Hand-off is a mutex and condvar per
-//! helper, so a request allocates nothing (a thread pool's job queue would, now and then), an
-//! idle team costs no CPU, and the serving thread works instead of waiting for a pool.
+//! policy batch's rows), the caller running the first. After each request a helper polls for
+//! [`SPIN`] before it sleeps on its mutex and condvar, so back-to-back requests never pay a
+//! sleeping thread's wake-up (20–55 µs on the developers' VMs, more than half a batch of 64
+//! observations), while an idle team costs no CPU. A request allocates nothing (a thread pool's
+//! job queue would, now and then) and the serving thread works instead of waiting for a pool.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// How long a helper (and the caller, for its helpers' shares) polls before sleeping: long
+/// enough that back-to-back requests never pay a sleeping thread's wake-up, short enough that
+/// an idle team sleeps within a fraction of a millisecond.
+pub const SPIN: Duration = Duration::from_micros(100);
 
 /// Work a helper thread runs once per request.
 pub trait Job: Send + 'static {
@@ -28,7 +37,14 @@ struct Signal {
     exit: bool,
 }
 
-type Control = Arc<(Mutex<Signal>, Condvar)>;
+/// `Signal`'s counters, readable without the lock while polling.
+#[derive(Debug, Default)]
+struct Mirror {
+    job: AtomicU64,
+    done: AtomicU64,
+}
+
+type Control = Arc<(Mutex<Signal>, Condvar, Mirror)>;
 
 #[derive(Debug)]
 struct Helper {
@@ -46,6 +62,24 @@ pub struct Team<J: Job> {
 /// A mutex whose holder panicked still holds plain buffers: keep using it.
 pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Polls `ready` for up to [`SPIN`]; the caller then sleeps on the condvar if it is not.
+fn spin_until(ready: impl Fn() -> bool) {
+    let start = Instant::now();
+    loop {
+        for _ in 0..64 {
+            if ready() {
+                return;
+            }
+            std::hint::spin_loop();
+        }
+        if start.elapsed() > SPIN {
+            return;
+        }
+        // a thread that shares this core (a busy machine's) gets it now and then
+        std::thread::yield_now();
+    }
 }
 
 impl<J: Job> Team<J> {
@@ -77,8 +111,11 @@ impl<J: Job> Team<J> {
     /// returns when all are done.
     pub fn run(&self) -> Result<(), Panicked> {
         for h in &self.helpers {
-            let (m, cv) = &*h.control;
-            lock(m).job += 1;
+            let (m, cv, mirror) = &*h.control;
+            let mut s = lock(m);
+            s.job += 1;
+            mirror.job.store(s.job, Ordering::Release);
+            drop(s);
             cv.notify_all();
         }
         let mut ok = match self.jobs.first() {
@@ -86,7 +123,9 @@ impl<J: Job> Team<J> {
             None => true,
         };
         for h in &self.helpers {
-            let (m, cv) = &*h.control;
+            let (m, cv, mirror) = &*h.control;
+            let posted = mirror.job.load(Ordering::Relaxed);
+            spin_until(|| mirror.done.load(Ordering::Acquire) == posted);
             let mut s = lock(m);
             while s.done != s.job {
                 s = cv.wait(s).unwrap_or_else(|e| e.into_inner());
@@ -98,9 +137,10 @@ impl<J: Job> Team<J> {
 }
 
 fn helper_loop<J: Job>(control: &Control, job: &Mutex<J>) {
-    let (m, cv) = &**control;
+    let (m, cv, mirror) = &**control;
     let mut seen = 0;
     loop {
+        spin_until(|| mirror.job.load(Ordering::Acquire) != seen);
         {
             let mut s = lock(m);
             while s.job == seen && !s.exit {
@@ -115,6 +155,8 @@ fn helper_loop<J: Job>(control: &Control, job: &Mutex<J>) {
         let mut s = lock(m);
         s.done = seen;
         s.failed |= !ok;
+        mirror.done.store(seen, Ordering::Release);
+        drop(s);
         cv.notify_all();
     }
 }
@@ -122,8 +164,10 @@ fn helper_loop<J: Job>(control: &Control, job: &Mutex<J>) {
 impl<J: Job> Drop for Team<J> {
     fn drop(&mut self) {
         for h in &self.helpers {
-            let (m, cv) = &*h.control;
+            let (m, cv, mirror) = &*h.control;
             lock(m).exit = true;
+            // ends a polling helper's wait now rather than after its spin
+            mirror.job.fetch_add(1, Ordering::Release);
             cv.notify_all();
         }
         for h in &mut self.helpers {
@@ -134,7 +178,6 @@ impl<J: Job> Drop for Team<J> {
         }
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -150,7 +193,11 @@ mod tests {
     #[test]
     fn every_job_runs_once_per_request_and_panics_are_reported() {
         let team = Team::new((0..3).map(|_| Count(0, false)).collect(), "test").expect("spawn");
-        for _ in 0..100 {
+        for i in 0..100 {
+            if i % 10 == 0 {
+                // past the poll: the helpers sleep on the condvar and are woken from it
+                std::thread::sleep(SPIN * 3);
+            }
             team.run().expect("no panic");
         }
         assert!(team.jobs().iter().all(|j| lock(j).0 == 100));
