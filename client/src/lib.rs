@@ -204,6 +204,14 @@ fn batch_port<'a>(
             .initial_max_slice_len(MAX_BATCH * obs_dim)
             .create()
             .map_err(ipc("creating the batch port"))?;
+        // the server rings the doorbell named by the requesting port: this one's is its own
+        if matches!(c.sleep, Sleep::Doorbell(_)) {
+            let bell = DoorbellNames::new(node.config(), &names.policy)
+                .client(port.id().value())
+                .and_then(|addr| Doorbell::bind(&addr))
+                .map_err(ipc("binding the batch port's doorbell"))?;
+            c.batch_bell = Some(bell);
+        }
         c.batch = Some(port);
     }
     c.batch
@@ -231,6 +239,8 @@ struct Connection {
     status: Option<StatusPort>,
     control: Option<ControlPort>,
     batch: Option<BatchPort>,
+    /// The batch port's doorbell (block mode with doorbells, once the port is open).
+    batch_bell: Option<Doorbell>,
     wake_server_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     wake_server: Notifier<ipc::Service>,
     /// Rings the server's doorbell.
@@ -248,9 +258,11 @@ enum Sleep {
 
 impl Connection {
     /// Polls `receive` until it yields, as the wait mode says (spin; or poll `block_spin`,
-    /// then sleep on the doorbell or the wake-clients listener); `None` after `timeout`.
+    /// then sleep on the doorbell, the batch port's for a batch, or the wake-clients listener);
+    /// `None` after `timeout`.
     fn await_answer<R>(
         &self,
+        batch: bool,
         timeout: Duration,
         block_spin: Duration,
         mut receive: impl FnMut() -> Result<Option<R>, ClientError>,
@@ -269,6 +281,10 @@ impl Connection {
                 _ if !matches!(self.sleep, Sleep::Spin) && left().is_zero() => return Ok(None),
                 // a ring may be stale (an answer this client already polled): look again
                 Sleep::Doorbell(bell) => {
+                    let bell = match &self.batch_bell {
+                        Some(b) if batch => b,
+                        _ => bell,
+                    };
                     bell.wait(left().min(Duration::from_millis(50)))
                         .map_err(ipc("waiting on the doorbell"))?;
                 }
@@ -503,6 +519,7 @@ impl PolicyClient {
             status: None,
             control: None,
             batch: None,
+            batch_bell: None,
             wake_server_service,
             wake_server,
             ringer,
@@ -607,7 +624,7 @@ impl PolicyClient {
             seq,
             deadline_unix_ns,
         };
-        self.round_trip(policy_port, obs, header, |pending, seq| {
+        self.round_trip(false, policy_port, obs, header, |pending, seq| {
             let Some(r) = pending.receive().map_err(ipc("receiving"))? else {
                 return Ok(None);
             };
@@ -653,7 +670,7 @@ impl PolicyClient {
             seq,
             deadline_unix_ns: 0,
         };
-        self.round_trip(batch_port, obs, header, |pending, seq| {
+        self.round_trip(true, batch_port, obs, header, |pending, seq| {
             let Some(r) = pending.receive().map_err(ipc("receiving"))? else {
                 return Ok(None);
             };
@@ -676,9 +693,11 @@ impl PolicyClient {
     /// wake a blocking server, await the answer as the wait mode says. No answer is a timeout
     /// or a gone server, an answer to another request an error, a rejection its status.
     /// `receive` polls for the answer (iceoryx2 receives sized and slice payloads with
-    /// different methods) and copies out its values when they are this request's and good.
+    /// different methods) and copies out its values when they are this request's and good;
+    /// `batch` says which port (and so which doorbell) the request goes through.
     fn round_trip<H, P, RH>(
         &mut self,
+        batch: bool,
         port: PortOpener<H, P, RH>,
         obs: &[f32],
         header: impl FnOnce(u64, u32) -> H,
@@ -723,7 +742,7 @@ impl PolicyClient {
             return Err(self.check_server());
         }
         conn.wake_server()?;
-        let reply = conn.await_answer(timeout, block_spin, || receive(&pending, seq))?;
+        let reply = conn.await_answer(batch, timeout, block_spin, || receive(&pending, seq))?;
         drop(pending);
         let Some(reply) = reply else {
             return Err(self.check_server());

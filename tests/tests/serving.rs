@@ -394,3 +394,58 @@ fn sigterm_stops_the_server_cleanly() {
     let text = std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
     assert!(text.contains("stopped"), "{text}");
 }
+
+/// The server wakes a batch's client by the doorbell named after the requesting port (the
+/// batch port, not the policy port) and broadcasts on `NAME/wake-clients` only when there is no
+/// such doorbell. A blocking client must bind its batch port's doorbell: one that slept on its
+/// policy port's instead woke only at its 50 ms re-check, answers ~1000× late, and every batch
+/// cost the server a broadcast, which this listener counts.
+#[test]
+fn a_blocking_clients_batches_are_rung_on_its_own_doorbell_not_broadcast() {
+    use iceoryx2::prelude::*;
+    let env = IoxEnv::new("bell");
+    let (dir, _) = model_dir(6);
+    let log = logs();
+    let _server = start_server(
+        &env,
+        dir.path(),
+        "t/bell",
+        "block",
+        &log.path().join("server.log"),
+    );
+    let mut client = PolicyClient::connect("t/bell", &env.client_options(WaitMode::Block))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let config = srpo_wire::iceoryx_config(Some(&env.domain), Some(env.root()))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let node = NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Service>()
+        .unwrap_or_else(|e| panic!("{e:?}"));
+    let names = srpo_wire::ServiceNames::new("t/bell");
+    let name: ServiceName = names
+        .wake_clients
+        .as_str()
+        .try_into()
+        .unwrap_or_else(|e| panic!("{e:?}"));
+    let listener = node
+        .service_builder(&name)
+        .event()
+        .open()
+        .unwrap_or_else(|e| panic!("{e:?}"))
+        .listener_builder()
+        .create()
+        .unwrap_or_else(|e| panic!("{e:?}"));
+    let (o, a) = (client.obs_dim(), client.act_dim());
+    let obs: Vec<f32> = (0..20 * o).map(|i| (i as f32 * 0.1).sin()).collect();
+    let mut actions = vec![0.0; 20 * a];
+    for _ in 0..20 {
+        client
+            .act_batch(&obs, &mut actions)
+            .unwrap_or_else(|e| panic!("batch: {e}"));
+    }
+    let mut broadcasts = 0;
+    listener
+        .try_wait(|_| broadcasts += 1)
+        .unwrap_or_else(|e| panic!("{e:?}"));
+    assert_eq!(broadcasts, 0, "batched answers were broadcast, not rung");
+}
