@@ -6,7 +6,8 @@
 //! [`Policy::act`] runs one observation as mat-vecs that skip the hidden ReLU outputs that are
 //! exactly zero (about half: it halves the weight traffic without changing the result);
 //! [`Policy::act_batch`] multiplies the whole batch by each layer's panels at once, so each
-//! weight is loaded once per tile of observations instead of once per observation. [`reference`](mod@reference) is a plain nalgebra forward used to
+//! weight is loaded once per tile of observations instead of once per observation;
+//! [`SplitPolicy`] splits large batches over helper threads. [`reference`](mod@reference) is a plain nalgebra forward used to
 //! check and benchmark the kernels.
 
 #![deny(missing_docs)]
@@ -15,7 +16,9 @@
 mod dirac;
 pub mod observation;
 pub mod reference;
+mod split;
 
 pub use dirac::{ActError, Policy, Scratch};
+pub use split::{SPLIT_MIN_ROWS, SplitError, SplitPolicy};
 pub use srpo_compute::{Kernel, KernelChoice, KernelUnavailable};
 pub use srpo_model_format::PolicyWeights;

@@ -4,7 +4,7 @@
 
 use srpo_diffusion::{LearnedSampler, SampleError, SamplerConfig, SamplerKind};
 use srpo_model_format::ModelFile;
-use srpo_policy::{Kernel, KernelUnavailable, Policy};
+use srpo_policy::{Kernel, KernelUnavailable, Policy, SPLIT_MIN_ROWS, SplitError, SplitPolicy};
 
 /// Which policy the server computes from a model file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -62,6 +62,9 @@ pub struct ActorConfig {
     pub threads: usize,
     /// Samplers: seed of the random stream.
     pub seed: u64,
+    /// SRPO: threads a batch of [`SPLIT_MIN_ROWS`] or more observations is split over, the
+    /// serving thread included.
+    pub batch_threads: usize,
 }
 
 impl Default for ActorConfig {
@@ -73,6 +76,7 @@ impl Default for ActorConfig {
             steps: None,
             threads: 1,
             seed: 0,
+            batch_threads: 1,
         }
     }
 }
@@ -119,13 +123,16 @@ pub enum PrepareError {
     /// The sampler could not be built.
     #[error(transparent)]
     Sampler(#[from] SampleError),
+    /// The threads SRPO's batches are split over could not be started.
+    #[error("starting the batch threads: {0}")]
+    Spawn(#[source] std::io::Error),
 }
 
 /// A prepared model, ready for requests.
 #[derive(Debug)]
 pub enum Actor {
-    /// SRPO's policy.
-    Srpo(Policy),
+    /// SRPO's policy, its large batches split over `batch_threads`.
+    Srpo(SplitPolicy),
     /// A diffusion sampler, with its buffers and threads.
     Sampler(LearnedSampler),
 }
@@ -134,10 +141,14 @@ impl Actor {
     /// Prepares `model` as `config` says (off the request path: packing, threads).
     pub fn prepare(model: &ModelFile, config: &ActorConfig) -> Result<Self, PrepareError> {
         Ok(match config.sampler() {
-            None => Actor::Srpo(match config.kernel {
-                Some(k) => Policy::with_kernel(&model.policy, k)?,
-                None => Policy::new(&model.policy),
-            }),
+            None => {
+                let policy = match config.kernel {
+                    Some(k) => Policy::with_kernel(&model.policy, k)?,
+                    None => Policy::new(&model.policy),
+                };
+                let split = SplitPolicy::new(policy, config.batch_threads, "srpo-batch");
+                Actor::Srpo(split.map_err(PrepareError::Spawn)?)
+            }
             Some(s) => Actor::Sampler(LearnedSampler::from_model(model, s)?),
         })
     }
@@ -145,7 +156,7 @@ impl Actor {
     /// Observation width.
     pub fn obs_dim(&self) -> usize {
         match self {
-            Actor::Srpo(p) => p.obs_dim(),
+            Actor::Srpo(p) => p.policy().obs_dim(),
             Actor::Sampler(s) => s.obs_dim(),
         }
     }
@@ -153,7 +164,7 @@ impl Actor {
     /// Action width.
     pub fn act_dim(&self) -> usize {
         match self {
-            Actor::Srpo(p) => p.act_dim(),
+            Actor::Srpo(p) => p.policy().act_dim(),
             Actor::Sampler(s) => s.act_dim(),
         }
     }
@@ -162,14 +173,14 @@ impl Actor {
     /// them). An error is a bug to log, never the client's fault.
     pub fn act(&self, obs: &[f32], action: &mut [f32]) -> Result<(), String> {
         match self {
-            Actor::Srpo(p) => p.act(obs, action).map_err(|e| e.to_string()),
+            Actor::Srpo(p) => p.policy().act(obs, action).map_err(|e| e.to_string()),
             Actor::Sampler(s) => s.act(obs, action).map_err(|e| e.to_string()),
         }
     }
 
     /// The actions of `count` observations, row-major `[count, obs_dim]` into
     /// `[count, act_dim]`, in one call: the SRPO policy multiplies the whole batch by each
-    /// layer at once; the samplers take the rows in turn (what a batch saves them is the
+    /// layer at once (split over its batch threads when large); the samplers take the rows in turn (what a batch saves them is the
     /// per-request transport).
     pub fn act_batch(&self, obs: &[f32], actions: &mut [f32]) -> Result<(), String> {
         let (o, a) = (self.obs_dim(), self.act_dim());
@@ -181,7 +192,9 @@ impl Actor {
             ));
         }
         match self {
-            Actor::Srpo(p) => p.act_batch(obs, actions).map_err(|e| e.to_string()),
+            Actor::Srpo(p) => p
+                .act_batch(obs, actions)
+                .map_err(|e: SplitError| e.to_string()),
             Actor::Sampler(_) => {
                 for (row, out) in obs.chunks_exact(o).zip(actions.chunks_exact_mut(a)) {
                     self.act(row, out)?;
@@ -194,7 +207,11 @@ impl Actor {
     /// What runs, for the log: the kernel, or the sampler and its N, steps and threads.
     pub fn describe(&self) -> String {
         match self {
-            Actor::Srpo(p) => format!("srpo, kernel {}", p.kernel()),
+            Actor::Srpo(p) => format!(
+                "srpo, kernel {}, batches of {SPLIT_MIN_ROWS}+ on {} threads",
+                p.policy().kernel(),
+                p.threads()
+            ),
             Actor::Sampler(s) => {
                 let c = s.config();
                 format!(

@@ -111,6 +111,13 @@ struct Args {
     /// Samplers: seed of the sampling noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// SRPO: threads a batched request of 16 or more observations is split over, the serving
+    /// thread included. 2 takes about a third off a batch of 64 when batches come back to back
+    /// and a second core is free; a batch more than 100 µs after the last stays on the serving
+    /// thread (the helper, which polls for 100 µs after each batch and then sleeps, would cost
+    /// its wake-up).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=256))]
+    batch_threads: u32,
     /// request: answer request-response clients (always on, with batched requests on
     /// SERVICE/batch). stream: also subscribe to observations on --obs-topic and publish each
     /// action on --action-topic, with the observation's source id and sequence number.
@@ -234,6 +241,7 @@ fn main() -> ExitCode {
             steps: args.steps.map(|n| n as usize),
             threads: args.sampler_threads as usize,
             seed: args.seed,
+            batch_threads: args.batch_threads as usize,
         },
         ..Config::new(models, args.service)
     };

@@ -1,4 +1,4 @@
-use srpo_policy::{Kernel, Policy, Scratch};
+use srpo_policy::{Kernel, Policy, Scratch, SplitPolicy};
 use srpo_tests::{Rng, random_policy};
 
 #[test]
@@ -33,6 +33,26 @@ fn act_does_not_allocate_after_warm_up() {
             }
         });
         assert_eq!(info.count_total, 0, "{kernel}: act_batch allocated");
+        let split = SplitPolicy::new(p, 2, "no-alloc").unwrap_or_else(|e| panic!("{e}"));
+        let batch = rng.vec(17 * 64, 1.0);
+        let mut out = [0.0f32; 6 * 64];
+        for _ in 0..3 {
+            // grows the shares' buffers (split or not: that depends on the gaps)
+            split
+                .act_batch(&batch, &mut out)
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+        let info = allocation_counter::measure(|| {
+            for _ in 0..10 {
+                split
+                    .act_batch(&batch, &mut out)
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
+        });
+        assert_eq!(
+            info.count_total, 0,
+            "{kernel}: SplitPolicy::act_batch allocated"
+        );
     }
 }
 

@@ -32,7 +32,7 @@ use srpo_benches::{
 use srpo_client::{ActionSubscriber, ClientOptions, ObservationPublisher, PolicyClient, WaitMode};
 use srpo_model_format::{BehaviorSpec, CriticSpec, ModelFile, ModelInfo, default_file_name};
 use srpo_plots::{Scale, Series, bar_chart_log, line_chart};
-use srpo_policy::Policy;
+use srpo_policy::{Policy, SPLIT_MIN_ROWS};
 use srpo_server::actor::{Actor, ActorConfig, PolicyKind};
 use srpo_wire::{
     Doorbell, DoorbellNames, FLAG_DOORBELL, MAX_ACT, PROTOCOL_VERSION, PolicyResponse,
@@ -80,6 +80,11 @@ struct Cli {
     /// Threads a sampler splits its candidates over (in-process rows and block-mode server).
     #[arg(long, default_value_t = 2)]
     sampler_threads: usize,
+    /// Also measure SRPO's batches of 16 or more split over this many threads (in-process,
+    /// and through a block-mode server with --batch-threads, next to the same server on one
+    /// thread); 1: no such rows. Not with --pin, which leaves each side one core.
+    #[arg(long, default_value_t = 2)]
+    batch_threads: usize,
     /// Pin the server's serving thread to CPU 1 and this client to CPU 0.
     #[arg(long)]
     pin: bool,
@@ -408,7 +413,7 @@ struct Variant {
     obs: usize,
     /// Block mode with short spins before sleeping (SRPO's adaptive variant).
     adaptive: bool,
-    /// Sampler threads.
+    /// Threads one request's work is split over: a sampler's candidates, an SRPO batch's rows.
     threads: usize,
     /// Observations per request (or stream sample).
     batch: usize,
@@ -440,6 +445,9 @@ impl Variant {
         let mut label = self.base_label(cli);
         if self.batch > 1 {
             label = format!("{label}, batch of {}", self.batch);
+            if self.threads > 1 {
+                label = format!("{label} on {} threads", self.threads);
+            }
         }
         if self.clients > 1 {
             let ticks = if self.aligned { "aligned" } else { "staggered" };
@@ -526,7 +534,8 @@ impl Ctx {
             .arg(&self.models)
             .args(["--service", service, "--wait", wait, "--stats-secs", "0"])
             .args(["--policy", kind.name()])
-            .args(["--sampler-threads", &threads.max(1).to_string()]);
+            .args(["--sampler-threads", &threads.max(1).to_string()])
+            .args(["--batch-threads", &threads.max(1).to_string()]);
         self.iox_args(&mut cmd, root);
         cmd
     }
@@ -674,6 +683,20 @@ fn variants(cli: &Cli, model: &ModelFile, cpp: bool) -> Result<Vec<Variant>> {
                         batch: k,
                         ..v(kind, t, false, 1)
                     });
+                }
+                // the split needs the client's core free while it waits (block mode) and the
+                // batches back to back (the polling windows: no sleeping thread between them)
+                if k >= SPLIT_MIN_ROWS && cli.batch_threads > 1 && !cli.pin {
+                    for (t, adaptive, n) in [
+                        (Transport::InProcess, false, cli.batch_threads),
+                        (Transport::IoxBlock, true, 1),
+                        (Transport::IoxBlock, true, cli.batch_threads),
+                    ] {
+                        out.push(Variant {
+                            batch: k,
+                            ..v(kind, t, adaptive, n)
+                        });
+                    }
                 }
             }
         } else {
@@ -1207,6 +1230,7 @@ fn measure_forward(
     let config = ActorConfig {
         kind: v.policy.unwrap_or(PolicyKind::Srpo),
         threads: v.threads,
+        batch_threads: v.threads,
         ..ActorConfig::default()
     };
     let actor = Actor::prepare(&ctx.model, &config)?;
@@ -1343,27 +1367,43 @@ fn batch_table(rows: &[&Row], cli: &Cli) -> String {
         .iter()
         .filter(|r| r.variant.policy == Some(PolicyKind::Srpo))
         .filter(|r| {
-            r.variant.batch > 1
-                || rows
-                    .iter()
-                    .any(|b| b.variant.batch > 1 && b.variant.transport == r.variant.transport)
+            let v = &r.variant;
+            let same = |b: &Variant| b.transport == v.transport && b.adaptive == v.adaptive;
+            v.batch > 1
+                || (v.clients == 1 && rows.iter().any(|b| b.variant.batch > 1 && same(&b.variant)))
         })
         .collect();
     if srpo.is_empty() {
         return String::new();
     }
     let mut md = String::from(
-        "\nSRPO batched: K observations per request or stream sample, one batched evaluation.\n\n| path | transport | K | p50 µs per request | p50 µs per observation |\n|---|---|---:|---:|---:|\n",
+        "\nSRPO batched: K observations per request or stream sample, one batched evaluation \
+         (batches of 16 or more split over the threads); the last column divides the cost per \
+         observation by the same path's at K = 1.\n\n\
+         | path | transport | K | threads | p50 µs per request | p50 µs per observation | over K = 1 |\n\
+         |---|---|---:|---:|---:|---:|---:|\n",
     );
-    for r in srpo {
+    for r in &srpo {
         let v = &r.variant;
+        let per_obs = us(&r.hist, 0.5) / v.batch as f64;
+        let single = srpo
+            .iter()
+            .find(|b| {
+                let u = &b.variant;
+                u.batch == 1
+                    && u.clients == 1
+                    && u.transport == v.transport
+                    && u.adaptive == v.adaptive
+            })
+            .map(|b| us(&b.hist, 0.5));
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.3} |\n",
+            "| {} | {} | {} | {} | {:.2} | {per_obs:.3} | {} |\n",
             v.path(),
             v.base_label(cli),
             v.batch,
+            v.threads,
             us(&r.hist, 0.5),
-            us(&r.hist, 0.5) / v.batch as f64
+            single.map_or("–".into(), |s| format!("{:.2}", per_obs / s))
         ));
     }
     md
