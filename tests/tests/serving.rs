@@ -351,8 +351,10 @@ fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
         "block",
         &log.path().join("server1.log"),
     );
-    let mut cmd = check_client(&env, "t/ks", &file, 20_000, 11, "block");
-    cmd.arg("--retry");
+    // the client runs until told to stop, so the kill finds it running however fast it is
+    let stop = log.path().join("stop");
+    let mut cmd = check_client(&env, "t/ks", &file, 0, 11, "block");
+    cmd.arg("--retry").arg("--until-file").arg(&stop);
     let client = Proc::spawn("retrying client", cmd, &log.path().join("client.log"));
     std::thread::sleep(Duration::from_millis(300));
     server.kill9();
@@ -364,13 +366,17 @@ fn a_waiting_client_recovers_when_a_killed_server_is_replaced() {
         "block",
         &log.path().join("server2.log"),
     );
+    // the request in flight over the outage is answered by the new server before the client
+    // looks for the file again
+    std::thread::sleep(Duration::from_millis(300));
+    std::fs::write(&stop, b"").unwrap_or_else(|e| panic!("{e}"));
     let (ok, out) = client.finish(2 * HANG);
     let err = std::fs::read_to_string(log.path().join("client.log")).unwrap_or_default();
     assert!(ok, "{out} {err}");
     eprintln!("the retrying client across the replacement: {}", out.trim());
     let v: serde_json::Value =
         serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
-    assert_eq!(v["ok"], 20_000, "{out}");
+    assert!(v["ok"].as_u64().unwrap_or(0) >= 1, "{out}");
     assert_eq!(v["wrong"], 0, "{out}");
     // the outage was seen (timeouts or server-gone errors, each retried), not slept through,
     // and no error ended the run
