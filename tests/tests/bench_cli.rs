@@ -79,7 +79,10 @@ fn srpo_bench_reports_every_policy_kind_in_markdown_json_and_png() {
     }
     for k in [8u64, 64] {
         let batched: Vec<_> = rows.iter().filter(|r| r["batch"] == k).collect();
-        assert_eq!(batched.len(), 3, "batch {k}: {text}");
+        // K = 64 adds the split rows: in-process on 2 threads, the server on 1 and on 2
+        let split = batched.iter().filter(|r| r["threads"] == 2).count();
+        let want = if k >= 16 { (6, 2) } else { (3, 0) };
+        assert_eq!((batched.len(), split), want, "batch {k}: {text}");
         for r in batched {
             let per = r["p50_us_per_obs"].as_f64().unwrap_or(0.0);
             let whole = r["p50_us"].as_f64().unwrap_or(0.0);
