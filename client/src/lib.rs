@@ -206,17 +206,22 @@ fn batch_port<'a>(
             .map_err(ipc("creating the batch port"))?;
         // the server rings the doorbell named by the requesting port: this one's is its own
         if matches!(c.sleep, Sleep::Doorbell(_)) {
-            let bell = DoorbellNames::new(node.config(), &names.policy)
-                .client(port.id().value())
-                .and_then(|addr| Doorbell::bind(&addr))
-                .map_err(ipc("binding the batch port's doorbell"))?;
-            c.batch_bell = Some(bell);
+            let doorbells = DoorbellNames::new(node.config(), &names.policy);
+            c.batch_bell = Some(bind_doorbell(&doorbells, port.id().value())?);
         }
         c.batch = Some(port);
     }
     c.batch
         .as_ref()
         .ok_or_else(|| ClientError::Ipc("no batch port".into()))
+}
+
+/// Binds the doorbell the server rings for answers to the client port `port_id`.
+fn bind_doorbell(doorbells: &DoorbellNames, port_id: u128) -> Result<Doorbell, ClientError> {
+    doorbells
+        .client(port_id)
+        .and_then(|addr| Doorbell::bind(&addr))
+        .map_err(ipc("binding the doorbell"))
 }
 
 /// Copies as many leading values of an answer as `out` holds (a longer answer than asked for
@@ -496,12 +501,9 @@ impl PolicyClient {
         let doorbells = DoorbellNames::new(self.node.config(), &self.names.policy);
         let sleep = match (self.opts.wait, self.opts.doorbell) {
             (WaitMode::Spin, _) => Sleep::Spin,
-            (WaitMode::Block, true) => Sleep::Doorbell(
-                doorbells
-                    .client(port.id().value())
-                    .and_then(|addr| Doorbell::bind(&addr))
-                    .map_err(ipc("binding the doorbell"))?,
-            ),
+            (WaitMode::Block, true) => {
+                Sleep::Doorbell(bind_doorbell(&doorbells, port.id().value())?)
+            }
             (WaitMode::Block, false) => Sleep::Event(Box::new(
                 event(&self.names.wake_clients)?
                     .listener_builder()

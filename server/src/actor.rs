@@ -4,7 +4,7 @@
 
 use srpo_diffusion::{LearnedSampler, SampleError, SamplerConfig, SamplerKind};
 use srpo_model_format::ModelFile;
-use srpo_policy::{Kernel, KernelUnavailable, Policy, SPLIT_MIN_ROWS, SplitError, SplitPolicy};
+use srpo_policy::{Kernel, KernelUnavailable, Policy, SPLIT_MIN_ROWS, SplitPolicy};
 
 /// Which policy the server computes from a model file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -180,8 +180,8 @@ impl Actor {
 
     /// The actions of `count` observations, row-major `[count, obs_dim]` into
     /// `[count, act_dim]`, in one call: the SRPO policy multiplies the whole batch by each
-    /// layer at once (split over its batch threads when large); the samplers take the rows in turn (what a batch saves them is the
-    /// per-request transport).
+    /// layer at once (split over its batch threads when large); the samplers take the rows in
+    /// turn (what a batch saves them is the per-request transport).
     pub fn act_batch(&self, obs: &[f32], actions: &mut [f32]) -> Result<(), String> {
         let (o, a) = (self.obs_dim(), self.act_dim());
         if obs.len() / o.max(1) != actions.len() / a.max(1) {
@@ -192,9 +192,7 @@ impl Actor {
             ));
         }
         match self {
-            Actor::Srpo(p) => p
-                .act_batch(obs, actions)
-                .map_err(|e: SplitError| e.to_string()),
+            Actor::Srpo(p) => p.act_batch(obs, actions).map_err(|e| e.to_string()),
             Actor::Sampler(_) => {
                 for (row, out) in obs.chunks_exact(o).zip(actions.chunks_exact_mut(a)) {
                     self.act(row, out)?;

@@ -425,6 +425,11 @@ struct Variant {
 }
 
 impl Variant {
+    /// Whether `other` goes the same way (transport and wait variant), whatever its batch.
+    fn same_path(&self, other: &Variant) -> bool {
+        self.transport == other.transport && self.adaptive == other.adaptive
+    }
+
     fn policy_name(&self) -> &'static str {
         self.policy.map_or("echo", PolicyKind::name)
     }
@@ -1368,9 +1373,11 @@ fn batch_table(rows: &[&Row], cli: &Cli) -> String {
         .filter(|r| r.variant.policy == Some(PolicyKind::Srpo))
         .filter(|r| {
             let v = &r.variant;
-            let same = |b: &Variant| b.transport == v.transport && b.adaptive == v.adaptive;
             v.batch > 1
-                || (v.clients == 1 && rows.iter().any(|b| b.variant.batch > 1 && same(&b.variant)))
+                || (v.clients == 1
+                    && rows
+                        .iter()
+                        .any(|b| b.variant.batch > 1 && v.same_path(&b.variant)))
         })
         .collect();
     if srpo.is_empty() {
@@ -1388,13 +1395,7 @@ fn batch_table(rows: &[&Row], cli: &Cli) -> String {
         let per_obs = us(&r.hist, 0.5) / v.batch as f64;
         let single = srpo
             .iter()
-            .find(|b| {
-                let u = &b.variant;
-                u.batch == 1
-                    && u.clients == 1
-                    && u.transport == v.transport
-                    && u.adaptive == v.adaptive
-            })
+            .find(|b| b.variant.batch == 1 && b.variant.same_path(v))
             .map(|b| us(&b.hist, 0.5));
         md.push_str(&format!(
             "| {} | {} | {} | {} | {:.2} | {per_obs:.3} | {} |\n",
