@@ -385,7 +385,7 @@ fn srpo_wakeups_times_every_kind_and_leaves_no_files_behind() {
         "srpo-wakeups failed:\n{stdout}\n{}",
         String::from_utf8_lossy(&run.stderr)
     );
-    for kind in ["doorbell", "iox-event", "iox-semaphore", "uds"] {
+    for kind in ["doorbell", "iox-event", "iox-semaphore", "semaphore", "uds"] {
         let row = stdout
             .lines()
             .find(|l| l.starts_with(&format!("| {kind} |")))

@@ -9,6 +9,9 @@
 //!   counting bit set in shared memory), what its event services use;
 //! - `iox-semaphore`: iceoryx2's semaphore event (a process-shared semaphore and a bit set in
 //!   shared memory), waited on without a timeout: its timed wait polls (see [`Kind::timed`]);
+//! - `semaphore`: a named POSIX semaphore per sleeper (`iceoryx2_bb_posix`'s, on the realtime
+//!   clock), waited on with a timeout: on that clock its timed wait is glibc's
+//!   `sem_timedwait`, a futex wait that the kernel times;
 //! - `uds`: a Unix stream socket carrying a request and an answer of the wire's sizes (the
 //!   transport of `srpo-bench`'s UDS rows, without the forward).
 #![forbid(unsafe_code)]
@@ -25,6 +28,11 @@ use clap::{Parser, ValueEnum};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::SemanticString;
 use iceoryx2_bb_lock_free::mpmc::bit_set::RelocatableBitSet;
+use iceoryx2_bb_posix::permission::Permission;
+use iceoryx2_bb_posix::semaphore::{
+    ClockType, CreationMode, NamedSemaphore, NamedSemaphoreBuilder, SemaphoreInterface,
+    SemaphoreTimedWaitError, SemaphoreWaitError,
+};
 use iceoryx2_cal::event::event_state::EventActivation;
 use iceoryx2_cal::event::{
     Event, EventId, FileName, Listener, ListenerBuilder, ListenerWaitError, NamedConceptBuilder,
@@ -74,6 +82,8 @@ enum Kind {
     IoxEvent,
     /// iceoryx2's semaphore event: a process-shared semaphore plus a bit set in shared memory.
     IoxSemaphore,
+    /// A named POSIX semaphore per sleeper, its timed waits kept by the kernel.
+    Semaphore,
     /// A Unix stream socket carrying the request and the answer.
     Uds,
 }
@@ -91,6 +101,7 @@ impl Kind {
             Kind::Doorbell => "doorbell",
             Kind::IoxEvent => "iox-event",
             Kind::IoxSemaphore => "iox-semaphore",
+            Kind::Semaphore => "semaphore",
             Kind::Uds => "uds",
         }
     }
@@ -218,6 +229,62 @@ impl<E: Event<RelocatableBitSet>> Side for IoxEvent<E> {
     }
 }
 
+/// The semaphore kind: each side creates its own named semaphore and posts the other's.
+struct Sems {
+    mine: NamedSemaphore,
+    theirs: NamedSemaphore,
+}
+
+impl Sems {
+    fn new(name: &str, echo: bool) -> Result<Self> {
+        let file = |side: &str| {
+            FileName::new(format!("{name}-{side}").as_bytes())
+                .map_err(|e| anyhow!("the semaphore name {name}-{side}: {e:?}"))
+        };
+        let (mine, theirs) = if echo {
+            (file("echo")?, file("bench")?)
+        } else {
+            (file("bench")?, file("echo")?)
+        };
+        // the realtime clock: on the monotonic one its timed wait polls like the event's
+        let mine = NamedSemaphoreBuilder::new(&mine)
+            .clock_type(ClockType::Realtime)
+            .creation_mode(CreationMode::PurgeAndCreate)
+            .permission(Permission::OWNER_READ | Permission::OWNER_WRITE)
+            .create()
+            .map_err(|e| anyhow!("creating the semaphore: {e:?}"))?;
+        let deadline = Instant::now() + HANG;
+        let theirs = loop {
+            match NamedSemaphoreBuilder::new(&theirs).open_existing() {
+                Ok(s) => break s,
+                Err(e) if Instant::now() > deadline => {
+                    bail!("the other side's semaphore did not appear: {e:?}")
+                }
+                Err(_) => std::thread::sleep(Duration::from_millis(2)),
+            }
+        };
+        Ok(Sems { mine, theirs })
+    }
+}
+
+impl Side for Sems {
+    fn wake(&mut self) -> Result<()> {
+        self.theirs
+            .post()
+            .map_err(|e| anyhow!("posting the other side's semaphore: {e:?}"))
+    }
+    fn sleep(&mut self, timeout: Option<Duration>) -> Result<Woke> {
+        match self.mine.timed_wait(timeout.unwrap_or(HANG)) {
+            Ok(true) => Ok(Woke::Yes),
+            Ok(false) => Ok(Woke::No),
+            Err(SemaphoreTimedWaitError::SemaphoreWaitError(SemaphoreWaitError::Interrupt)) => {
+                Ok(Woke::No)
+            }
+            Err(e) => bail!("waiting on the semaphore: {e:?}"),
+        }
+    }
+}
+
 /// The UDS kind: the bench writes a request and reads the answer; the echo the reverse.
 struct Uds {
     stream: UnixStream,
@@ -287,6 +354,7 @@ fn side(kind: Kind, name: &str, echo: bool) -> Result<Box<dyn Side>> {
         Kind::Doorbell => Box::new(Bells::new(name, echo)?),
         Kind::IoxEvent => Box::new(IoxEvent::<UnixDatagramShmBitSet>::new(name, echo)?),
         Kind::IoxSemaphore => Box::new(IoxEvent::<SemaphoreShmBitSet>::new(name, echo)?),
+        Kind::Semaphore => Box::new(Sems::new(name, echo)?),
         Kind::Uds => Box::new(Uds::new(name, echo)?),
     })
 }
