@@ -173,31 +173,44 @@ struct IoxEvent<E: Event<RelocatableBitSet>> {
     notifier: E::Notifier,
 }
 
+/// The file names of this side's and the other side's object of a kind named by files.
+fn side_files(name: &str, echo: bool) -> Result<(FileName, FileName)> {
+    let file = |side: &str| {
+        FileName::new(format!("{name}-{side}").as_bytes())
+            .map_err(|e| anyhow!("the name {name}-{side}: {e:?}"))
+    };
+    Ok(if echo {
+        (file("echo")?, file("bench")?)
+    } else {
+        (file("bench")?, file("echo")?)
+    })
+}
+
+/// Opens the other side's object, retrying until it has made it or [`HANG`] has passed.
+fn open_theirs<T, E: std::fmt::Debug>(
+    what: &str,
+    mut open: impl FnMut() -> Result<T, E>,
+) -> Result<T> {
+    let deadline = Instant::now() + HANG;
+    loop {
+        match open() {
+            Ok(t) => return Ok(t),
+            Err(e) if Instant::now() > deadline => {
+                bail!("the other side's {what} did not appear: {e:?}")
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(2)),
+        }
+    }
+}
+
 impl<E: Event<RelocatableBitSet>> IoxEvent<E> {
     fn new(name: &str, echo: bool) -> Result<Self> {
-        let file = |side: &str| {
-            FileName::new(format!("{name}-{side}").as_bytes())
-                .map_err(|e| anyhow!("the event name {name}-{side}: {e:?}"))
-        };
-        let (mine, theirs) = if echo {
-            (file("echo")?, file("bench")?)
-        } else {
-            (file("bench")?, file("echo")?)
-        };
+        let (mine, theirs) = side_files(name, echo)?;
         let listener = E::ListenerBuilder::new(&mine)
             .event_id_max(EventId::new(1))
             .create()
             .map_err(|e| anyhow!("creating the listener: {e:?}"))?;
-        let deadline = Instant::now() + HANG;
-        let notifier = loop {
-            match E::NotifierBuilder::new(&theirs).open() {
-                Ok(n) => break n,
-                Err(e) if Instant::now() > deadline => {
-                    bail!("the other side's listener did not appear: {e:?}")
-                }
-                Err(_) => std::thread::sleep(Duration::from_millis(2)),
-            }
-        };
+        let notifier = open_theirs("listener", || E::NotifierBuilder::new(&theirs).open())?;
         Ok(IoxEvent { listener, notifier })
     }
 }
@@ -237,15 +250,7 @@ struct Sems {
 
 impl Sems {
     fn new(name: &str, echo: bool) -> Result<Self> {
-        let file = |side: &str| {
-            FileName::new(format!("{name}-{side}").as_bytes())
-                .map_err(|e| anyhow!("the semaphore name {name}-{side}: {e:?}"))
-        };
-        let (mine, theirs) = if echo {
-            (file("echo")?, file("bench")?)
-        } else {
-            (file("bench")?, file("echo")?)
-        };
+        let (mine, theirs) = side_files(name, echo)?;
         // the realtime clock: on the monotonic one its timed wait polls like the event's
         let mine = NamedSemaphoreBuilder::new(&mine)
             .clock_type(ClockType::Realtime)
@@ -253,16 +258,9 @@ impl Sems {
             .permission(Permission::OWNER_READ | Permission::OWNER_WRITE)
             .create()
             .map_err(|e| anyhow!("creating the semaphore: {e:?}"))?;
-        let deadline = Instant::now() + HANG;
-        let theirs = loop {
-            match NamedSemaphoreBuilder::new(&theirs).open_existing() {
-                Ok(s) => break s,
-                Err(e) if Instant::now() > deadline => {
-                    bail!("the other side's semaphore did not appear: {e:?}")
-                }
-                Err(_) => std::thread::sleep(Duration::from_millis(2)),
-            }
-        };
+        let theirs = open_theirs("semaphore", || {
+            NamedSemaphoreBuilder::new(&theirs).open_existing()
+        })?;
         Ok(Sems { mine, theirs })
     }
 }
@@ -295,14 +293,7 @@ impl Uds {
     fn new(name: &str, echo: bool) -> Result<Self> {
         let addr = SocketAddr::from_abstract_name(format!("srpo-wakeups/{name}"))?;
         let stream = if echo {
-            let deadline = Instant::now() + HANG;
-            loop {
-                match UnixStream::connect_addr(&addr) {
-                    Ok(s) => break s,
-                    Err(e) if Instant::now() > deadline => return Err(e.into()),
-                    Err(_) => std::thread::sleep(Duration::from_millis(2)),
-                }
-            }
+            open_theirs("socket", || UnixStream::connect_addr(&addr))?
         } else {
             UnixListener::bind_addr(&addr)?.accept()?.0
         };
