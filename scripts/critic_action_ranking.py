@@ -3,13 +3,26 @@ Q at the data action against uniformly random and perturbed (±0.2) actions.
 
     python scripts/critic_action_ranking.py DATASET.npz CRITIC.safetensors [...] [--states N]
 
-CRITIC is a trainer critic stage file (DIR/stages/critic.safetensors) or a model file.
+CRITIC is a trainer critic stage file (DIR/stages/critic.safetensors) or a model file. Actions
+are divided by the trainer's action scale (the largest |action| when it exceeds 1), as the
+critic saw them.
 
 Needs numpy and srpo_client (`pip install ./client/python`). See docs/TRAINING.md."""
 import argparse
 
 import numpy as np
 from srpo_client.reference import ReferenceCritic
+
+
+def dataset_rows(path, states, rng):
+    """`states` rows of a D4RL-layout .npz drawn without replacement: (observations, actions in
+    the trainer's units: divided by the largest |action| when it exceeds 1)."""
+    d = np.load(path)
+    actions = d["actions"]
+    scale = max(1.0, float(np.abs(actions).max()))
+    n = len(actions)
+    idx = rng.choice(n, min(states, n), replace=False)
+    return d["observations"][idx], actions[idx] / scale
 
 
 def q(critic, s, a):
@@ -23,11 +36,8 @@ def main():
     ap.add_argument("critic", nargs="+")
     ap.add_argument("--states", type=int, default=1000, help="dataset states drawn (seed 0)")
     args = ap.parse_args()
-    d = np.load(args.dataset)
     rng = np.random.default_rng(0)
-    n = len(d["observations"])
-    idx = rng.choice(n, min(args.states, n), replace=False)
-    s, a = d["observations"][idx].astype(np.float32), d["actions"][idx].astype(np.float32)
+    s, a = dataset_rows(args.dataset, args.states, rng)
     for path in args.critic:
         c = ReferenceCritic(path)
         qd = q(c, s, a)

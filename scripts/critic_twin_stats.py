@@ -18,6 +18,7 @@ Needs numpy and srpo_client (`pip install ./client/python`)."""
 import argparse
 
 import numpy as np
+from critic_action_ranking import dataset_rows
 from srpo_client.reference import ReferenceCritic
 
 
@@ -31,13 +32,8 @@ def main():
     ap.add_argument("critic", nargs="+")
     ap.add_argument("--states", type=int, default=20000, help="dataset rows drawn (seed 0)")
     args = ap.parse_args()
-    d = np.load(args.dataset)
-    actions = d["actions"]
-    scale = max(1.0, float(np.abs(actions).max()))
     rng = np.random.default_rng(0)
-    n = len(actions)
-    idx = rng.choice(n, min(args.states, n), replace=False)
-    s, a = d["observations"][idx], actions[idx] / scale
+    s, a = dataset_rows(args.dataset, args.states, rng)
     u = rng.uniform(-1, 1, a.shape)
     for path in args.critic:
         c = ReferenceCritic(path)
