@@ -30,12 +30,17 @@ def q(critic, s, a):
     return critic.q(s, a)[0].min(axis=0)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def critic_args(doc, states, states_help):
+    """The command line both critic diagnostics take: a dataset, critic files, `--states`."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", help="D4RL-layout .npz (observations, actions)")
     ap.add_argument("critic", nargs="+")
-    ap.add_argument("--states", type=int, default=1000, help="dataset states drawn (seed 0)")
-    args = ap.parse_args()
+    ap.add_argument("--states", type=int, default=states, help=states_help)
+    return ap.parse_args()
+
+
+def main():
+    args = critic_args(__doc__, 1000, "dataset states drawn (seed 0)")
     rng = np.random.default_rng(0)
     s, a = dataset_rows(args.dataset, args.states, rng)
     for path in args.critic:

@@ -15,10 +15,9 @@ CRITIC is a trainer critic stage file (DIR/stages/critic.safetensors) or a model
 are divided by the trainer's action scale (the largest |action| when it exceeds 1).
 
 Needs numpy and srpo_client (`pip install ./client/python`)."""
-import argparse
 
 import numpy as np
-from critic_action_ranking import dataset_rows
+from critic_action_ranking import critic_args, dataset_rows
 from srpo_client.reference import ReferenceCritic
 
 
@@ -27,11 +26,7 @@ def cosine(x, y):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("dataset", help="D4RL-layout .npz (observations, actions)")
-    ap.add_argument("critic", nargs="+")
-    ap.add_argument("--states", type=int, default=20000, help="dataset rows drawn (seed 0)")
-    args = ap.parse_args()
+    args = critic_args(__doc__, 20000, "dataset rows drawn (seed 0)")
     rng = np.random.default_rng(0)
     s, a = dataset_rows(args.dataset, args.states, rng)
     u = rng.uniform(-1, 1, a.shape)
