@@ -141,8 +141,10 @@ pub const DEFAULT_BETA: f32 = 0.05;
 
 /// The largest β [`beta_from_coverage`] gives. Data whose actions fill the action box at
 /// every state (coverage near 1) would otherwise get an unbounded β, a policy that follows
-/// the critic alone; on random Pendulum actions β 3 returned what β 1 did.
-pub const COVERAGE_BETA_MAX: f32 = 1.0;
+/// the critic alone. On the five broad sets measured (coverage 1.0–2.7: Hopper's and
+/// Walker2d's replay buffers, three Pendulum sets) 0.5 is within 1.1 normalized points of the
+/// best β tried on each, where 1 was 3.3 under on Hopper's buffer (docs/QUALITY.md).
+pub const COVERAGE_BETA_MAX: f32 = 0.5;
 
 /// β of the default outside AntMaze, where ∇ₐQ is divided by its batch RMS
 /// ([`GuidanceNorm::Batch`]): 1 ÷ (coverage − 1), the inverse of how much more the behaviour

@@ -105,7 +105,7 @@ struct Cli {
     awr_temperature: Option<f32>,
     /// Temperature β. With --guidance-norm batch (the default outside AntMaze) β is the
     /// critic's push relative to the score term, and by default it follows from the data:
-    /// 1 ÷ (coverage − 1), at most 1, where the coverage is how much more the behaviour
+    /// 1 ÷ (coverage − 1), at most 0.5, where the coverage is how much more the behaviour
     /// model's ε-loss is at actions drawn uniformly from the action box than at the data's own
     /// (about 1 when the data's actions fill the box, 12–14 on one policy's halfcheetah-medium,
     /// so β 0.08 there; measured at the start of the policy stage and printed). With `off` or
