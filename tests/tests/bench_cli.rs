@@ -202,10 +202,12 @@ fn srpo_quality_trains_every_objective_on_shared_stages_and_resumes_without_redo
             let server = r["server_p50_us"].as_f64().unwrap_or(f64::NAN);
             assert!(server > 0.0 && server <= round_trip, "{r}");
             let policy = r["policy"].as_str().unwrap_or_default().to_owned();
-            // SRPO's β from the data's coverage, at most 0.5, as its model file records it
+            // SRPO's β from the data's coverage, at most the rule's cap, as its model file
+            // records it
             let beta = r["beta"].as_f64();
             if policy == "srpo" {
-                assert!(beta.is_some_and(|b| b > 0.0 && b <= 0.5), "{r}");
+                let cap = f64::from(srpo_train::config::COVERAGE_BETA_MAX);
+                assert!(beta.is_some_and(|b| b > 0.0 && b <= cap), "{r}");
             } else {
                 assert!(r["beta"].is_null(), "{r}");
             }
