@@ -14,15 +14,20 @@ import numpy as np
 from srpo_client.reference import ReferenceCritic
 
 
+def trainer_scale(actions):
+    """The action scale srpo-train divides a dataset's actions by (its default: the largest
+    |action| when it exceeds 1), so a critic is evaluated in the units it was trained in."""
+    return max(1.0, float(np.abs(actions).max()))
+
+
 def dataset_rows(path, states, rng):
     """`states` rows of a D4RL-layout .npz drawn without replacement: (observations, actions in
-    the trainer's units: divided by the largest |action| when it exceeds 1)."""
+    the trainer's units, see `trainer_scale`)."""
     d = np.load(path)
     actions = d["actions"]
-    scale = max(1.0, float(np.abs(actions).max()))
     n = len(actions)
     idx = rng.choice(n, min(states, n), replace=False)
-    return d["observations"][idx], actions[idx] / scale
+    return d["observations"][idx], actions[idx] / trainer_scale(actions)
 
 
 def q(critic, s, a):

@@ -8,12 +8,14 @@ advantages: the statistics docs/QUALITY.md compares when asking what should set 
   std of the data's actions at a state (it also counts how far apart the neighbours are);
 - with CRITIC (a trainer critic stage file or a model file): on 20 N other random rows, the RMS of
   ∇ₐQ (the mean of the target heads, as SRPO's guidance uses it), std(Q − V), and
-  std(Q − V) ÷ (RMS ∇ₐQ × spread), in the critic's reward units.
+  std(Q − V) ÷ (RMS ∇ₐQ × spread), in the critic's reward units; actions (and the spread in
+  that ratio) are divided by the trainer's action scale, as the critic saw them.
 
 Needs numpy and srpo_client (`pip install ./client/python`)."""
 import argparse
 
 import numpy as np
+from critic_action_ranking import trainer_scale
 from srpo_client.reference import ReferenceCritic
 
 
@@ -44,12 +46,13 @@ def main():
     print(f"{args.dataset}: {n} rows, action spread at a state {s:.3f}, over the whole set {act.std(0).mean():.3f}")
     if args.critic:
         c = ReferenceCritic(args.critic)
+        scale = trainer_scale(act)
         idx = rng.choice(n, min(20 * args.rows, n), replace=False)
-        q, g = c.q(obs[idx], act[idx])
+        q, g = c.q(obs[idx], act[idx] / scale)
         adv = q.mean(0) - c.v(obs[idx])
         g_rms = float(np.sqrt((g.mean(0) ** 2).mean()))
         print(f"{args.critic}: RMS dQ/da {g_rms:.3f}, std(Q - V) {adv.std():.3f}, "
-              f"std(Q - V) / (RMS dQ/da x spread) {adv.std() / (g_rms * s):.2f}")
+              f"std(Q - V) / (RMS dQ/da x spread) {adv.std() / (g_rms * s / scale):.2f}")
 
 
 if __name__ == "__main__":
