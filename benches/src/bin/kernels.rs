@@ -98,6 +98,15 @@ fn time(reps: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
+/// The name of the training GEMM's path on `kernel` (see `gemm::gemm_with`).
+fn gemm_path(kernel: Kernel) -> &'static str {
+    if kernel == Kernel::Avx512 {
+        "ours-avx512"
+    } else {
+        "matrixmultiply"
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     let best = Kernel::best();
@@ -133,10 +142,17 @@ fn main() -> Result<()> {
     }
     let peak_at = |t: usize| peak.iter().find(|p| p.0 == t).map_or(f64::NAN, |p| p.1);
 
+    // the training GEMM's paths here: ours where the CPU has AVX-512, beside matrixmultiply's
+    // (which picks its own SIMD level), so one run compares them
+    let mut paths = vec![(best, gemm_path(best))];
+    if best == Kernel::Avx512 {
+        let other = Kernel::available().into_iter().find(|&k| k != best);
+        paths.extend(other.map(|k| (k, gemm_path(k))));
+    }
     if cli.sections.contains(&Section::Gemm) {
-        heading(&format!(
-            "\n# training GEMM ({best}), GFLOP/s and share of the peak at that thread count"
-        ));
+        heading(
+            "\n# training GEMM, GFLOP/s and share of the peak at that thread count (paths alternated)",
+        );
     }
     for &t in cli
         .threads
@@ -161,17 +177,34 @@ fn main() -> Result<()> {
                 let a = Operand::seen_as(&ad, (m, k), ta);
                 let bo = Operand::seen_as(&bd, (k, n), tb);
                 let mut c = vec![0.0f32; m * n];
-                let s = pool.install(|| time(cli.reps, || gemm::gemm(1.0, a, bo, 0.0, &mut c, m)));
-                let g = 2.0 * (m * k * n) as f64 / s / 1e9;
-                let share = 100.0 * g / peak_at(t);
-                if cli.json {
-                    let row = json!({"section": "gemm", "threads": t, "batch": b, "shape": name,
-                        "m": m, "k": k, "n": n, "gflops": g, "peak_percent": share});
-                    println!("{row}");
-                } else {
-                    println!(
-                        "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5}  {g:7.1} GFLOP/s  {share:5.1} %"
-                    );
+                // the paths alternate, one product each per repetition, so the machine's
+                // drift between minutes falls on both
+                let mut times = vec![Vec::new(); paths.len()];
+                pool.install(|| {
+                    for rep in 0..=cli.reps.max(1) {
+                        for (&(kernel, _), ts) in paths.iter().zip(&mut times) {
+                            let t0 = Instant::now();
+                            gemm::gemm_with(kernel, 1.0, a, bo, 0.0, &mut c, m);
+                            // the first round warms the packing buffers and caches
+                            if rep > 0 {
+                                ts.push(t0.elapsed().as_secs_f64());
+                            }
+                        }
+                    }
+                });
+                for (&(_, path), ts) in paths.iter().zip(times) {
+                    let g = 2.0 * (m * k * n) as f64 / median(ts) / 1e9;
+                    let share = 100.0 * g / peak_at(t);
+                    if cli.json {
+                        let row = json!({"section": "gemm", "threads": t, "batch": b,
+                            "shape": name, "path": path, "m": m, "k": k, "n": n, "gflops": g,
+                            "peak_percent": share});
+                        println!("{row}");
+                    } else {
+                        println!(
+                            "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5} {path:14} {g:7.1} GFLOP/s  {share:5.1} %"
+                        );
+                    }
                 }
             }
         }

@@ -1,7 +1,8 @@
 //! The training GEMM: `c = alpha · op(a) · op(b) + beta · c` on column-major f32 matrices.
 //!
-//! Products go through matrixmultiply's run-time-dispatched SIMD sgemm (packing both operands,
-//! cache-blocked); large ones are split over the rayon pool by columns of the result, or by
+//! Products go through our own packed 32 × 12 kernel where the CPU has AVX-512 ([`avx512`]),
+//! and matrixmultiply's run-time-dispatched SIMD sgemm elsewhere (both pack both operands in
+//! cache-sized blocks); large ones are split over the rayon pool by columns of the result, or by
 //! rows when it has more rows than columns, at whole multiples of the kernel's tiles, so each
 //! value is summed in the order one thread would sum it and results do not depend on the
 //! thread count. One-row and rank-one products (the scalar heads of Q and V) use vectorised
@@ -11,6 +12,9 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::Kernel;
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 /// A column-major matrix operand, used as stored or transposed (no copy: only the strides
 /// change).
@@ -114,8 +118,26 @@ const SPLIT: usize = 64;
 /// # Panics
 /// If the shapes do not chain or a slice is shorter than its shape (a programming error,
 /// never input-dependent).
-#[allow(unsafe_code)]
 pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows: usize) {
+    gemm_with(Kernel::best(), alpha, a, b, beta, c, c_rows);
+}
+
+/// [`gemm`] on a chosen kernel, for comparing them: [`Kernel::Avx512`] runs our packed
+/// kernel, the others matrixmultiply's (which picks its own SIMD level at run time).
+///
+/// # Panics
+/// As [`gemm`]; and if the CPU does not run `kernel`.
+#[allow(unsafe_code)]
+pub fn gemm_with(
+    kernel: Kernel,
+    alpha: f32,
+    a: Operand,
+    b: Operand,
+    beta: f32,
+    c: &mut [f32],
+    c_rows: usize,
+) {
+    assert!(kernel.is_available(), "gemm: {kernel} not on this CPU");
     let (m, k) = a.dims();
     let (kb, n) = b.dims();
     assert!(
@@ -134,7 +156,7 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     // a one-row or rank-one product wastes most of a packed SIMD kernel's tile; plain loops
     // over contiguous columns are several times faster there
     if m == 1 || k == 1 {
-        thin_gemm(Kernel::best(), alpha, a, b, beta, c, m);
+        thin_gemm(kernel, alpha, a, b, beta, c, m);
         return;
     }
     let (rsa, csa) = a.strides();
@@ -154,6 +176,8 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     } else {
         (m, part(n))
     };
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = kernel == Kernel::Avx512;
     let col_blocks = n.div_ceil(cols_per);
     let blocks = m.div_ceil(rows_per) * col_blocks;
     let base = SharedC(c.as_mut_ptr());
@@ -164,8 +188,22 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
         // columns [j0, j0 + cols) of op(b) at j0·csb in `b` (k·n values), all asserted above;
         // that block of `c` (m × n, leading dimension m) starts at r0 + j0·m. The blocks tile
         // `c` without overlap, so each task writes values no other task touches, and `c` stays
-        // mutably borrowed by this function until every task is done.
+        // mutably borrowed by this function until every task is done. The AVX-512 path runs
+        // only where the CPU has it.
         unsafe {
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                avx512::sgemm(
+                    (rows, k, cols),
+                    alpha,
+                    (a.data.as_ptr().add(r0 * rsa), rsa, csa),
+                    (b.data.as_ptr().add(j0 * csb), rsb, csb),
+                    beta,
+                    base.at(r0 + j0 * m),
+                    m,
+                );
+                return;
+            }
             matrixmultiply::sgemm(
                 rows,
                 k,
@@ -352,7 +390,10 @@ mod tests {
             // one-row products: a tail of the dot's lanes, of the transposed path's blocks
             (1, 300, 130),
             (1, 0, 7),
+            (5, 0, 3),
             (512, 256, 260),
+            // more rows than the AVX-512 path packs at once, edge tiles both ways
+            (600, 70, 41),
             // deep, tall and wide enough for several of the packed blocks
             (300, 600, 50),
             (20, 300, 2100),
@@ -361,27 +402,29 @@ mod tests {
                 let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
                 let a = Operand::seen_as(&ad, (m, k), ta);
                 let b = Operand::seen_as(&bd, (k, n), tb);
-                let mut c = fill(m * n, 0.3);
-                let c0 = c.clone();
-                gemm(0.5, a, b, 2.0, &mut c, m);
-                // beta 0 never reads c
-                let mut fresh = vec![f32::NAN; m * n];
-                gemm(0.5, a, b, 0.0, &mut fresh, m);
-                assert!(
-                    fresh.iter().all(|v| v.is_finite()),
-                    "{m}x{k}x{n}: c was read"
-                );
-                for j in 0..n {
-                    for i in 0..m {
-                        let dot: f64 = (0..k)
-                            .map(|p| f64::from(a.at(i, p)) * f64::from(b.at(p, j)))
-                            .sum();
-                        let want = 0.5 * dot + 2.0 * f64::from(c0[j * m + i]);
-                        let err = (f64::from(c[j * m + i]) - want).abs();
-                        assert!(
-                            err < 1e-3 * (1.0 + want.abs()),
-                            "{m}x{k}x{n} {ta}{tb}: {err}"
-                        );
+                for kernel in Kernel::available() {
+                    let mut c = fill(m * n, 0.3);
+                    let c0 = c.clone();
+                    gemm_with(kernel, 0.5, a, b, 2.0, &mut c, m);
+                    // beta 0 never reads c
+                    let mut fresh = vec![f32::NAN; m * n];
+                    gemm_with(kernel, 0.5, a, b, 0.0, &mut fresh, m);
+                    assert!(
+                        fresh.iter().all(|v| v.is_finite()),
+                        "{m}x{k}x{n} on {kernel}: c was read"
+                    );
+                    for j in 0..n {
+                        for i in 0..m {
+                            let dot: f64 = (0..k)
+                                .map(|p| f64::from(a.at(i, p)) * f64::from(b.at(p, j)))
+                                .sum();
+                            let want = 0.5 * dot + 2.0 * f64::from(c0[j * m + i]);
+                            let err = (f64::from(c[j * m + i]) - want).abs();
+                            assert!(
+                                err < 1e-3 * (1.0 + want.abs()),
+                                "{m}x{k}x{n} {ta}{tb} on {kernel}: {err}"
+                            );
+                        }
                     }
                 }
             }
@@ -427,28 +470,34 @@ mod tests {
         // second is split by rows (op(a) the dearer to pack), 700 rows unevenly
         for (m, k, n, ta) in [(300, 300, 401, true), (700, 300, 170, false)] {
             let (ad, bd) = (fill(m * k, 0.1), fill(k * n, 0.2));
-            let run = |threads: usize, caller: bool| {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .expect("pool");
-                let mut c = fill(m * n, 0.3);
-                let a = Operand::seen_as(&ad, (m, k), ta);
-                let b = Operand::seen_as(&bd, (k, n), false);
-                let mut product = || gemm(1.5, a, b, 0.5, &mut c, m);
-                pool.install(|| {
-                    if caller {
-                        on_this_thread(product)
-                    } else {
-                        product()
-                    }
-                });
-                c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-            };
-            let one = run(1, false);
-            assert_eq!(one, run(2, false), "{m}x{k}x{n}");
-            assert_eq!(one, run(3, false), "{m}x{k}x{n}");
-            assert_eq!(one, run(3, true), "{m}x{k}x{n} on the calling thread");
+            for kernel in Kernel::available() {
+                let run = |threads: usize, caller: bool| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .expect("pool");
+                    let mut c = fill(m * n, 0.3);
+                    let a = Operand::seen_as(&ad, (m, k), ta);
+                    let b = Operand::seen_as(&bd, (k, n), false);
+                    let mut product = || gemm_with(kernel, 1.5, a, b, 0.5, &mut c, m);
+                    pool.install(|| {
+                        if caller {
+                            on_this_thread(product)
+                        } else {
+                            product()
+                        }
+                    });
+                    c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                let one = run(1, false);
+                assert_eq!(one, run(2, false), "{m}x{k}x{n} on {kernel}");
+                assert_eq!(one, run(3, false), "{m}x{k}x{n} on {kernel}");
+                assert_eq!(
+                    one,
+                    run(3, true),
+                    "{m}x{k}x{n} on {kernel}, the calling thread"
+                );
+            }
         }
     }
 }
