@@ -134,6 +134,14 @@ unsafe fn tile(
     ldc: usize,
     (rows, cols): (usize, usize),
 ) {
+    // the tile of `c` is read (or written) only after the depth loop: ask for its lines
+    // now, so their misses overlap the loop instead of stalling the epilogue (a deep product
+    // re-reads `c` once per depth block, too large for L2)
+    for j in 0..cols {
+        let col = c.wrapping_add(j * ldc).cast::<i8>();
+        _mm_prefetch::<_MM_HINT_T0>(col);
+        _mm_prefetch::<_MM_HINT_T0>(col.wrapping_add(4 * rows - 1));
+    }
     let mut lo = [_mm512_setzero_ps(); NR];
     let mut hi = [_mm512_setzero_ps(); NR];
     for p in 0..kc {
