@@ -260,6 +260,8 @@ unsafe fn transpose8(src: *const f32, ld: usize) -> [__m256; 8] {
 ///
 /// # Safety
 /// AVX-512F; the block is readable; `dst` holds `mc` rounded up to `MR` rows of `kc`, aligned.
+// called once per block: kept out of line, so a profile tells packing from the kernel
+#[inline(never)]
 #[target_feature(enable = "avx512f,avx2")]
 unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, (rs, cs): (usize, usize), dst: *mut f32) {
     for s in 0..mc.div_ceil(MR) {
@@ -316,6 +318,8 @@ unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, (rs, cs): (usize, usize), 
 ///
 /// # Safety
 /// AVX-512F; the block is readable; `dst` holds `nc` rounded up to `NR` columns of `kc`.
+// called once per block: kept out of line, so a profile tells packing from the kernel
+#[inline(never)]
 #[target_feature(enable = "avx512f,avx2")]
 unsafe fn pack_b(kc: usize, nc: usize, b: *const f32, (rs, cs): (usize, usize), dst: *mut f32) {
     // where value (p, j) of the block goes

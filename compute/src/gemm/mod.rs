@@ -1,9 +1,9 @@
 //! The training GEMM: `c = alpha · op(a) · op(b) + beta · c` on column-major f32 matrices.
 //!
-//! Products go through our own packed 32 × 12 kernel where the CPU has AVX-512 ([`avx512`]),
-//! and matrixmultiply's run-time-dispatched SIMD sgemm elsewhere (both pack both operands in
-//! cache-sized blocks); large ones are split over the rayon pool by columns of the result, or by
-//! rows when it has more rows than columns, at whole multiples of the kernel's tiles, so each
+//! Products go through our own packed 32 × 12 kernel where the CPU has AVX-512
+//! (`gemm/avx512.rs`), and matrixmultiply's run-time-dispatched SIMD sgemm elsewhere (both pack
+//! both operands in cache-sized blocks); large ones are split over the rayon pool by columns of
+//! the result, or by rows when it has more rows than columns, at whole multiples of 64, so each
 //! value is summed in the order one thread would sum it and results do not depend on the
 //! thread count. One-row and rank-one products (the scalar heads of Q and V) use vectorised
 //! loops instead, compiled per kernel.
@@ -108,9 +108,9 @@ pub fn on_this_thread<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// The split's granularity (rows or columns of the result): a multiple of every sgemm
-/// kernel's tile sides and of matrixmultiply's row block, so each thread blocks its part as
-/// one thread blocks the whole.
+/// The split's granularity (rows or columns of the result): a multiple of matrixmultiply's
+/// tile sides and row block, so each thread blocks its part as one thread blocks the whole
+/// (our AVX-512 kernel's bits do not depend on where a tile falls).
 const SPLIT: usize = 64;
 
 /// `c = alpha · op(a) · op(b) + beta · c` for `c` of `c_rows` rows, column-major.
