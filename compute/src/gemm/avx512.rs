@@ -58,7 +58,6 @@ fn aligned(buf: &mut Vec<Line>, floats: usize) -> *mut f32 {
 /// The CPU has AVX-512F; the pointers and strides address `m × k`, `k × n` and `m × n`
 /// (leading dimension `ldc ≥ m`) values, the last writable and overlapping neither operand.
 #[target_feature(enable = "avx512f,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn sgemm(
     (m, k, n): (usize, usize, usize),
     alpha: f32,
