@@ -98,15 +98,6 @@ fn time(reps: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
-/// The name of the training GEMM's path on `kernel` (see `gemm::gemm_with`).
-fn gemm_path(kernel: Kernel) -> &'static str {
-    if kernel == Kernel::Avx512 {
-        "ours-avx512"
-    } else {
-        "matrixmultiply"
-    }
-}
-
 fn main() -> Result<()> {
     let cli = Cli::parse();
     let best = Kernel::best();
@@ -144,10 +135,10 @@ fn main() -> Result<()> {
 
     // the training GEMM's paths here: ours where the CPU has AVX-512, beside matrixmultiply's
     // (which picks its own SIMD level), so one run compares them
-    let mut paths = vec![(best, gemm_path(best))];
+    let mut paths = vec![(best, gemm::path_name(best))];
     if best == Kernel::Avx512 {
         let other = Kernel::available().into_iter().find(|&k| k != best);
-        paths.extend(other.map(|k| (k, gemm_path(k))));
+        paths.extend(other.map(|k| (k, gemm::path_name(k))));
     }
     if cli.sections.contains(&Section::Gemm) {
         heading(

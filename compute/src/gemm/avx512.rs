@@ -165,9 +165,9 @@ unsafe fn tile(
         return;
     }
     let mut copy = [0.0f32; MR * NR];
-    for j in 0..cols {
-        for i in 0..rows {
-            if beta != 0.0 {
+    if beta != 0.0 {
+        for j in 0..cols {
+            for i in 0..rows {
                 // SAFETY: (i, j) is inside the tile's part of `c`.
                 copy[i + j * MR] = unsafe { *c.add(i + j * ldc) };
             }

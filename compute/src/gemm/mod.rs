@@ -122,6 +122,15 @@ pub fn gemm(alpha: f32, a: Operand, b: Operand, beta: f32, c: &mut [f32], c_rows
     gemm_with(Kernel::best(), alpha, a, b, beta, c, c_rows);
 }
 
+/// The name of the path [`gemm_with`] takes on `kernel`, for reports that compare them.
+pub fn path_name(kernel: Kernel) -> &'static str {
+    if kernel == Kernel::Avx512 {
+        "ours-avx512"
+    } else {
+        "matrixmultiply"
+    }
+}
+
 /// [`gemm`] on a chosen kernel, for comparing them: [`Kernel::Avx512`] runs our packed
 /// kernel, the others matrixmultiply's (which picks its own SIMD level at run time).
 ///
