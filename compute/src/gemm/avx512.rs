@@ -94,19 +94,23 @@ pub(super) unsafe fn sgemm(
                     // SAFETY: as above for op(b) and `bp`.
                     unsafe { pack_b(kc, nc, b.add(pc * rsb + jc * csb), (rsb, csb), bp) };
                     for jr in (0..nc).step_by(NR) {
+                        let cols = NR.min(nc - jr);
                         for ir in (0..mc).step_by(MR) {
                             // SAFETY: the slivers at ir·kc and jr·kc are packed above; the
                             // tile at (ic + ir, jc + jr) is inside `c`, cut to its edges.
                             unsafe {
-                                tile(
-                                    kc,
-                                    ap.add(ir * kc),
-                                    bp.add(jr * kc),
-                                    (alpha, beta),
+                                let at = (
+                                    ap.add(ir * kc).cast_const(),
+                                    bp.add(jr * kc).cast_const(),
                                     c.add(ic + ir + (jc + jr) * ldc),
-                                    ldc,
-                                    (MR.min(mc - ir), NR.min(nc - jr)),
-                                )
+                                );
+                                let edge = (MR.min(mc - ir), cols);
+                                // the last sliver's padding columns are not computed
+                                match cols {
+                                    9.. => tile::<NR>(kc, at, (alpha, beta), ldc, edge),
+                                    5..=8 => tile::<8>(kc, at, (alpha, beta), ldc, edge),
+                                    _ => tile::<4>(kc, at, (alpha, beta), ldc, edge),
+                                }
                             };
                         }
                     }
@@ -116,20 +120,19 @@ pub(super) unsafe fn sgemm(
     });
 }
 
-/// One `rows × cols` tile (at most `MR × NR`) of `c`: the product of a packed op(a) sliver
-/// and a packed op(b) sliver over `kc`, scaled into `c`. An edge tile is computed in full
-/// (the packs are zero-padded) and goes through the same vector epilogue on a copy, so its
-/// values have the bits a full tile gives them.
+/// One `rows × cols` tile (at most `MR × W`, `W ≤ NR`) of `c`: the product of a packed op(a)
+/// sliver and the first `W` columns of a packed op(b) sliver over `kc`, scaled into `c`. An
+/// edge tile is computed in full (the packs are zero-padded) and goes through the same vector
+/// epilogue on a copy, so its values have the bits a full tile gives them; so does a narrower
+/// `W`, which only leaves out columns.
 ///
 /// # Safety
 /// AVX-512F; `a` holds `kc · MR` and `b` `kc · NR` packed values; the tile is inside `c`.
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn tile(
+unsafe fn tile<const W: usize>(
     kc: usize,
-    a: *const f32,
-    b: *const f32,
+    (a, b, c): (*const f32, *const f32, *mut f32),
     (alpha, beta): (f32, f32),
-    c: *mut f32,
     ldc: usize,
     (rows, cols): (usize, usize),
 ) {
@@ -141,8 +144,8 @@ unsafe fn tile(
         _mm_prefetch::<_MM_HINT_T0>(col);
         _mm_prefetch::<_MM_HINT_T0>(col.wrapping_add(4 * rows - 1));
     }
-    let mut lo = [_mm512_setzero_ps(); NR];
-    let mut hi = [_mm512_setzero_ps(); NR];
+    let mut lo = [_mm512_setzero_ps(); W];
+    let mut hi = [_mm512_setzero_ps(); W];
     for p in 0..kc {
         // SAFETY: depth p of the slivers is inside them; `a` is 64-byte aligned (packed in
         // `Line`s, slivers of MR floats a depth).
@@ -152,14 +155,14 @@ unsafe fn tile(
                 _mm512_load_ps(a.add(p * MR + 16)),
             )
         };
-        for j in 0..NR {
-            // SAFETY: as above.
+        for j in 0..W {
+            // SAFETY: as above (W ≤ NR).
             let bj = _mm512_set1_ps(unsafe { *b.add(p * NR + j) });
             lo[j] = _mm512_fmadd_ps(a0, bj, lo[j]);
             hi[j] = _mm512_fmadd_ps(a1, bj, hi[j]);
         }
     }
-    if rows == MR && cols == NR {
+    if rows == MR && cols == W {
         // SAFETY: the full tile is inside `c`.
         unsafe { epilogue(&lo, &hi, alpha, beta, c, ldc) };
         return;
@@ -173,7 +176,7 @@ unsafe fn tile(
             }
         }
     }
-    // SAFETY: `copy` is a full MR × NR tile.
+    // SAFETY: `copy` holds MR × NR ≥ MR × W values.
     unsafe { epilogue(&lo, &hi, alpha, beta, copy.as_mut_ptr(), MR) };
     for j in 0..cols {
         for i in 0..rows {
@@ -183,14 +186,14 @@ unsafe fn tile(
     }
 }
 
-/// `c = alpha · acc + beta · c` on a full tile (`beta == 0` does not read `c`).
+/// `c = alpha · acc + beta · c` on a full `MR × W` tile (`beta == 0` does not read `c`).
 ///
 /// # Safety
-/// AVX-512F; `c` addresses `MR × NR` values, leading dimension `ldc`.
+/// AVX-512F; `c` addresses `MR × W` values, leading dimension `ldc`.
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn epilogue(
-    lo: &[__m512; NR],
-    hi: &[__m512; NR],
+unsafe fn epilogue<const W: usize>(
+    lo: &[__m512; W],
+    hi: &[__m512; W],
     alpha: f32,
     beta: f32,
     c: *mut f32,
@@ -198,7 +201,7 @@ unsafe fn epilogue(
 ) {
     let al = _mm512_set1_ps(alpha);
     let be = _mm512_set1_ps(beta);
-    for j in 0..NR {
+    for j in 0..W {
         // SAFETY: column j of the tile is MR values at c + j·ldc.
         unsafe {
             let col = c.add(j * ldc);
@@ -263,50 +266,45 @@ unsafe fn transpose8(src: *const f32, ld: usize) -> [__m256; 8] {
 #[inline(never)]
 #[target_feature(enable = "avx512f,avx2")]
 unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, (rs, cs): (usize, usize), dst: *mut f32) {
-    for s in 0..mc.div_ceil(MR) {
-        let i0 = s * MR;
-        let rows = MR.min(mc - i0);
-        // SAFETY (the whole body): reads stay in the caller's block (row < mc, depth < kc);
-        // writes stay in sliver s of `dst`.
-        unsafe {
-            let d = dst.add(s * MR * kc);
-            let at = |i: usize, p: usize| {
-                if i < rows {
-                    *a.add((i0 + i) * rs + p * cs)
-                } else {
-                    0.0
+    let (full, slivers) = (mc / MR, mc.div_ceil(MR));
+    // SAFETY (the whole body): reads stay in the caller's block (row < mc, depth < kc); writes
+    // stay in the first `slivers` slivers of `dst`.
+    unsafe {
+        let at = |i: usize, p: usize| if i < mc { *a.add(i * rs + p * cs) } else { 0.0 };
+        // where value (i, p) of the block goes
+        let slot = |i: usize, p: usize| (i / MR) * MR * kc + p * MR + i % MR;
+        if rs == 1 {
+            // columns contiguous (W in the forward passes): each column read front to back,
+            // its 32-row pieces copied to their slivers (sliver by sliver, every read would
+            // jump a whole column ahead, a page apart at 1024 rows, where no prefetcher follows)
+            for p in 0..kc {
+                let src = a.add(p * cs);
+                for s in 0..full {
+                    let (from, to) = (src.add(s * MR), dst.add(slot(s * MR, p)));
+                    _mm512_store_ps(to, _mm512_loadu_ps(from));
+                    _mm512_store_ps(to.add(16), _mm512_loadu_ps(from.add(16)));
                 }
-            };
-            if rs == 1 {
-                // columns contiguous: copies
-                for p in 0..kc {
-                    let (src, dp) = (a.add(i0 + p * cs), d.add(p * MR));
-                    if rows == MR {
-                        _mm512_store_ps(dp, _mm512_loadu_ps(src));
-                        _mm512_store_ps(dp.add(16), _mm512_loadu_ps(src.add(16)));
-                    } else {
-                        (0..MR).for_each(|i| *dp.add(i) = at(i, p));
+                (full * MR..slivers * MR).for_each(|i| *dst.add(slot(i, p)) = at(i, p));
+            }
+        } else if cs == 1 {
+            // rows contiguous along the depth (Wᵀ): 8 × 8 transposes, the edges by value
+            let (full_rows, full_p) = (mc / 8 * 8, kc / 8 * 8);
+            for r0 in (0..full_rows).step_by(8) {
+                for p0 in (0..full_p).step_by(8) {
+                    let t = transpose8(a.add(r0 * rs + p0), rs);
+                    for (q, v) in t.iter().enumerate() {
+                        // 8 rows from a multiple of 8 stay in one sliver
+                        _mm256_store_ps(dst.add(slot(r0, p0 + q)), *v);
                     }
                 }
-            } else if cs == 1 {
-                // rows contiguous along the depth (Wᵀ): 8 × 8 transposes, the edges by value
-                let (full_rows, full_p) = (rows / 8 * 8, kc / 8 * 8);
-                for r0 in (0..full_rows).step_by(8) {
-                    for p0 in (0..full_p).step_by(8) {
-                        let t = transpose8(a.add((i0 + r0) * rs + p0), rs);
-                        for (q, v) in t.iter().enumerate() {
-                            _mm256_store_ps(d.add((p0 + q) * MR + r0), *v);
-                        }
-                    }
-                }
-                for i in 0..MR {
-                    let from = if i < full_rows { full_p } else { 0 };
-                    (from..kc).for_each(|p| *d.add(p * MR + i) = at(i, p));
-                }
-            } else {
-                for p in 0..kc {
-                    (0..MR).for_each(|i| *d.add(p * MR + i) = at(i, p));
-                }
+            }
+            for i in 0..slivers * MR {
+                let from = if i < full_rows { full_p } else { 0 };
+                (from..kc).for_each(|p| *dst.add(slot(i, p)) = at(i, p));
+            }
+        } else {
+            for i in 0..slivers * MR {
+                (0..kc).for_each(|p| *dst.add(slot(i, p)) = at(i, p));
             }
         }
     }
@@ -347,18 +345,20 @@ unsafe fn pack_b(kc: usize, nc: usize, b: *const f32, (rs, cs): (usize, usize), 
                 let from = if j < full_cols { full_p } else { 0 };
                 (from..kc).for_each(|p| *dst.add(slot(p, j)) = at(p, j));
             }
-        } else {
-            // rows contiguous (xᵀ in the weight gradients), or neither: by value, in the
-            // order the packed slivers are written
-            for j0 in (0..padded).step_by(NR) {
-                for p in 0..kc {
-                    if cs == 1 && j0 + NR <= nc {
-                        let src = b.add(p * rs + j0);
-                        std::ptr::copy_nonoverlapping(src, dst.add(slot(p, j0)), NR);
-                    } else {
-                        (j0..j0 + NR).for_each(|j| *dst.add(slot(p, j)) = at(p, j));
-                    }
+        } else if cs == 1 {
+            // rows contiguous (xᵀ in the weight gradients): each row read front to back, its
+            // 12-column pieces copied to their slivers
+            let full = nc / NR * NR;
+            for p in 0..kc {
+                let src = b.add(p * rs);
+                for j0 in (0..full).step_by(NR) {
+                    std::ptr::copy_nonoverlapping(src.add(j0), dst.add(slot(p, j0)), NR);
                 }
+                (full..padded).for_each(|j| *dst.add(slot(p, j)) = at(p, j));
+            }
+        } else {
+            for j in 0..padded {
+                (0..kc).for_each(|p| *dst.add(slot(p, j)) = at(p, j));
             }
         }
     }
