@@ -413,3 +413,37 @@ fn srpo_wakeups_times_every_kind_and_leaves_no_files_behind() {
         .collect();
     assert!(left.is_empty(), "srpo-wakeups left {left:?}");
 }
+
+/// srpo-kernels gives every GEMM shape on every path of this CPU a rate and both shares: of
+/// the best peak, and of the peak measured beside each repetition.
+#[test]
+fn srpo_kernels_reports_each_gemm_against_the_peak_and_the_peak_beside_it() {
+    let run = Command::new(cargo_bin("srpo-benches", "srpo-kernels"))
+        .args(["--sections", "peak,gemm", "--threads", "1", "--batches", "64"])
+        .args(["--reps", "2", "--json"])
+        .output()
+        .unwrap_or_else(|e| panic!("running srpo-kernels: {e}"));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "srpo-kernels failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let rows: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    let gemms: Vec<_> = rows.iter().filter(|r| r["section"] == "gemm").collect();
+    // four shapes, each on every path (ours beside matrixmultiply on AVX-512 machines)
+    let mut paths: Vec<&str> = gemms.iter().filter_map(|r| r["path"].as_str()).collect();
+    paths.sort_unstable();
+    paths.dedup();
+    assert!(!paths.is_empty(), "{stdout}");
+    assert_eq!(gemms.len(), 4 * paths.len(), "{stdout}");
+    for row in gemms {
+        for field in ["gflops", "peak_percent", "beside_peak_percent"] {
+            let v = row[field].as_f64().unwrap_or(f64::NAN);
+            assert!(v.is_finite() && v > 0.0, "{field} in {row}");
+        }
+    }
+}

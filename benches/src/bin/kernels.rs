@@ -5,7 +5,10 @@
 //! behaviour model's 256↔1024 layers at batch 256 and 2048: forward, weight gradient, input
 //! gradient); and one step of each training stage, with the GEMM FLOP/s the step sustains
 //! (multiply-adds counted by `srpo-compute`), each as a share of the peak at that thread
-//! count. Medians of `--reps` timed repetitions.
+//! count. Medians of `--reps` timed repetitions. Each GEMM repetition also measures the peak
+//! just before it, and the GEMM's share is given against that too (the median of the
+//! repetitions' shares): on a shared machine the rate moves within a minute, and the
+//! register-only loop does not feel a neighbour's cache traffic that the GEMM does.
 #![forbid(unsafe_code)]
 
 use std::time::Instant;
@@ -76,6 +79,10 @@ enum Stage {
 #[global_allocator]
 static ALLOC: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
+/// Iterations of the FMA loop measured beside each GEMM repetition: about 20 ms per thread
+/// at this machine's rate, long enough that starting its threads costs under 1 %.
+const PROBE_ITERS: u64 = 10_000_000;
+
 /// HalfCheetah's widths, the paper's networks.
 const DIMS: (usize, usize) = (17, 6);
 
@@ -142,7 +149,9 @@ fn main() -> Result<()> {
     }
     if cli.sections.contains(&Section::Gemm) {
         heading(
-            "\n# training GEMM, GFLOP/s and share of the peak at that thread count (paths alternated)",
+            "\n# training GEMM, GFLOP/s and share of the peak at that thread count (paths alternated):\n\
+             # of the best peak above, and the median of each repetition's share of a peak\n\
+             # measured just before it",
         );
     }
     for &t in cli
@@ -168,32 +177,44 @@ fn main() -> Result<()> {
                 let a = Operand::seen_as(&ad, (m, k), ta);
                 let bo = Operand::seen_as(&bd, (k, n), tb);
                 let mut c = vec![0.0f32; m * n];
+                let flops = 2.0 * (m * k * n) as f64;
                 // the paths alternate, one product each per repetition, so the machine's
-                // drift between minutes falls on both
-                let mut times = vec![Vec::new(); paths.len()];
+                // drift between minutes falls on both; and each repetition measures the peak
+                // right before its products, so a share can be taken against the rate the
+                // machine gave at that moment (it moves by tens of percent within a minute)
+                let mut rates = vec![Vec::new(); paths.len()];
+                let mut beside = Vec::new();
                 pool.install(|| {
                     for rep in 0..=cli.reps.max(1) {
-                        for (&(kernel, _), ts) in paths.iter().zip(&mut times) {
+                        let probe = fma_gflops(best, t, PROBE_ITERS);
+                        // the pool's threads slept through the probe: wake them untimed
+                        gemm::gemm_with(paths[0].0, 1.0, a, bo, 0.0, &mut c, m);
+                        for (&(kernel, _), rs) in paths.iter().zip(&mut rates) {
                             let t0 = Instant::now();
                             gemm::gemm_with(kernel, 1.0, a, bo, 0.0, &mut c, m);
                             // the first round warms the packing buffers and caches
                             if rep > 0 {
-                                ts.push(t0.elapsed().as_secs_f64());
+                                rs.push(flops / t0.elapsed().as_secs_f64() / 1e9);
                             }
+                        }
+                        if rep > 0 {
+                            beside.push(probe);
                         }
                     }
                 });
-                for (&(_, path), ts) in paths.iter().zip(times) {
-                    let g = 2.0 * (m * k * n) as f64 / median(ts) / 1e9;
+                for (&(_, path), rs) in paths.iter().zip(rates) {
+                    let paired =
+                        100.0 * median(rs.iter().zip(&beside).map(|(g, p)| g / p).collect());
+                    let g = median(rs);
                     let share = 100.0 * g / peak_at(t);
                     if cli.json {
                         let row = json!({"section": "gemm", "threads": t, "batch": b,
                             "shape": name, "path": path, "m": m, "k": k, "n": n, "gflops": g,
-                            "peak_percent": share});
+                            "peak_percent": share, "beside_peak_percent": paired});
                         println!("{row}");
                     } else {
                         println!(
-                            "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5} {path:14} {g:7.1} GFLOP/s  {share:5.1} %"
+                            "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5} {path:14} {g:7.1} GFLOP/s  {share:5.1} %  {paired:5.1} %"
                         );
                     }
                 }
