@@ -414,12 +414,20 @@ fn srpo_wakeups_times_every_kind_and_leaves_no_files_behind() {
     assert!(left.is_empty(), "srpo-wakeups left {left:?}");
 }
 
-/// srpo-kernels gives every GEMM shape on every path of this CPU a rate and both shares: of
-/// the best peak, and of the peak measured beside each repetition.
+/// srpo-kernels gives every GEMM shape on every path of this CPU a rate and both shares (of
+/// the best peak, and of the peak measured beside each repetition), on two threads both as one
+/// split product and as the behaviour step's two halves.
 #[test]
 fn srpo_kernels_reports_each_gemm_against_the_peak_and_the_peak_beside_it() {
     let run = Command::new(cargo_bin("srpo-benches", "srpo-kernels"))
-        .args(["--sections", "peak,gemm", "--threads", "1", "--batches", "64"])
+        .args([
+            "--sections",
+            "peak,gemm",
+            "--threads",
+            "1,2",
+            "--batches",
+            "64",
+        ])
         .args(["--reps", "2", "--json"])
         .output()
         .unwrap_or_else(|e| panic!("running srpo-kernels: {e}"));
@@ -439,7 +447,17 @@ fn srpo_kernels_reports_each_gemm_against_the_peak_and_the_peak_beside_it() {
     paths.sort_unstable();
     paths.dedup();
     assert!(!paths.is_empty(), "{stdout}");
-    assert_eq!(gemms.len(), 4 * paths.len(), "{stdout}");
+    let count = |threads: u64, split: &str| {
+        gemms
+            .iter()
+            .filter(|r| r["threads"] == threads && r["split"] == split)
+            .count()
+    };
+    assert_eq!(count(1, "product"), 4 * paths.len(), "{stdout}");
+    assert_eq!(count(1, "halves"), 0, "{stdout}");
+    assert_eq!(count(2, "product"), 4 * paths.len(), "{stdout}");
+    assert_eq!(count(2, "halves"), 4 * paths.len(), "{stdout}");
+    assert_eq!(gemms.len(), 12 * paths.len(), "{stdout}");
     for row in gemms {
         for field in ["gflops", "peak_percent", "beside_peak_percent"] {
             let v = row[field].as_f64().unwrap_or(f64::NAN);

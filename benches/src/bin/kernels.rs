@@ -8,7 +8,10 @@
 //! count. Medians of `--reps` timed repetitions. Each GEMM repetition also measures the peak
 //! just before it, and the GEMM's share is given against that too (the median of the
 //! repetitions' shares): on a shared machine the rate moves within a minute, and the
-//! register-only loop does not feel a neighbour's cache traffic that the GEMM does.
+//! register-only loop does not feel a neighbour's cache traffic that the GEMM does. On two
+//! threads or more each shape is also timed as the behaviour step runs it there: two half-batch
+//! products side by side, each on its own thread (`split` "halves", against "product": one
+//! product split over the pool).
 #![forbid(unsafe_code)]
 
 use std::time::Instant;
@@ -105,6 +108,72 @@ fn time(reps: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
+/// A GEMM shape of the behaviour model's 256 ↔ 1024 layers.
+#[derive(Debug, Clone)]
+struct GemmShape {
+    /// What the product is in the step.
+    name: &'static str,
+    m: usize,
+    k: usize,
+    n: usize,
+    /// Whether op(a) and op(b) are the stored matrices' transposes.
+    transposed: (bool, bool),
+}
+
+/// The behaviour step's products at batch `b`: forward, weight gradient, input gradient.
+fn gemm_shapes(b: usize) -> [GemmShape; 4] {
+    let shape = |name, (m, k, n), transposed| GemmShape {
+        name,
+        m,
+        k,
+        n,
+        transposed,
+    };
+    [
+        shape("fwd 256->1024", (1024, 256, b), (false, false)),
+        shape("fwd 1024->256", (256, 1024, b), (false, false)),
+        shape("dW 1024x256", (1024, b, 256), (false, true)),
+        shape("dx 1024->256", (256, 1024, b), (true, false)),
+    ]
+}
+
+/// One product's operands and result, in buffers of its own.
+struct GemmCase {
+    shape: GemmShape,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+impl GemmCase {
+    /// A case of `shape` with buffers of its own.
+    fn new(shape: GemmShape) -> Self {
+        let fill =
+            |len: usize| -> Vec<f32> { (0..len).map(|i| ((i % 97) as f32 * 0.01).sin()).collect() };
+        let GemmShape { m, k, n, .. } = shape;
+        GemmCase {
+            shape,
+            a: fill(m * k),
+            b: fill(k * n),
+            c: vec![0.0; m * n],
+        }
+    }
+
+    /// `c = a · b` on `kernel`'s path.
+    fn run(&mut self, kernel: Kernel) {
+        let GemmShape {
+            m,
+            k,
+            n,
+            transposed,
+            ..
+        } = self.shape;
+        let a = Operand::seen_as(&self.a, (m, k), transposed.0);
+        let b = Operand::seen_as(&self.b, (k, n), transposed.1);
+        gemm::gemm_with(kernel, 1.0, a, b, 0.0, &mut self.c, m);
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     let best = Kernel::best();
@@ -163,35 +232,38 @@ fn main() -> Result<()> {
             .num_threads(t)
             .build()
             .context("building the thread pool")?;
+        // one product split over the pool, and (on two threads or more) the behaviour step's
+        // way: the batch's two halves side by side, each half's product on its own thread
+        let mut variants: Vec<_> = paths.iter().map(|&(k, p)| (k, p, false)).collect();
+        if t >= 2 {
+            variants.extend(paths.iter().map(|&(k, p)| (k, p, true)));
+        }
         for &b in &cli.batches {
-            for (name, m, k, n, ta, tb) in [
-                ("fwd 256->1024", 1024, 256, b, false, false),
-                ("fwd 1024->256", 256, 1024, b, false, false),
-                ("dW 1024x256", 1024, b, 256, false, true),
-                ("dx 1024->256", 256, 1024, b, true, false),
-            ] {
-                let fill = |len: usize| -> Vec<f32> {
-                    (0..len).map(|i| ((i % 97) as f32 * 0.01).sin()).collect()
-                };
-                let (ad, bd) = (fill(m * k), fill(k * n));
-                let a = Operand::seen_as(&ad, (m, k), ta);
-                let bo = Operand::seen_as(&bd, (k, n), tb);
-                let mut c = vec![0.0f32; m * n];
-                let flops = 2.0 * (m * k * n) as f64;
-                // the paths alternate, one product each per repetition, so the machine's
-                // drift between minutes falls on both; and each repetition measures the peak
+            for (shape, half) in gemm_shapes(b).into_iter().zip(gemm_shapes(b / 2)) {
+                let mut product = GemmCase::new(shape.clone());
+                let (mut first, mut second) = (GemmCase::new(half.clone()), GemmCase::new(half));
+                let flops = 2.0 * (shape.m * shape.k * shape.n) as f64;
+                // the variants alternate, one product each per repetition, so the machine's
+                // drift between minutes falls on all; and each repetition measures the peak
                 // right before its products, so a share can be taken against the rate the
                 // machine gave at that moment (it moves by tens of percent within a minute)
-                let mut rates = vec![Vec::new(); paths.len()];
+                let mut rates = vec![Vec::new(); variants.len()];
                 let mut beside = Vec::new();
                 pool.install(|| {
                     for rep in 0..=cli.reps.max(1) {
                         let probe = fma_gflops(best, t, PROBE_ITERS);
                         // the pool's threads slept through the probe: wake them untimed
-                        gemm::gemm_with(paths[0].0, 1.0, a, bo, 0.0, &mut c, m);
-                        for (&(kernel, _), rs) in paths.iter().zip(&mut rates) {
+                        product.run(paths[0].0);
+                        for (&(kernel, _, halved), rs) in variants.iter().zip(&mut rates) {
                             let t0 = Instant::now();
-                            gemm::gemm_with(kernel, 1.0, a, bo, 0.0, &mut c, m);
+                            if halved {
+                                rayon::join(
+                                    || gemm::on_this_thread(|| first.run(kernel)),
+                                    || gemm::on_this_thread(|| second.run(kernel)),
+                                );
+                            } else {
+                                product.run(kernel);
+                            }
                             // the first round warms the packing buffers and caches
                             if rep > 0 {
                                 rs.push(flops / t0.elapsed().as_secs_f64() / 1e9);
@@ -202,19 +274,22 @@ fn main() -> Result<()> {
                         }
                     }
                 });
-                for (&(_, path), rs) in paths.iter().zip(rates) {
+                let GemmShape { name, m, k, n, .. } = shape;
+                for (&(_, path, halved), rs) in variants.iter().zip(rates) {
                     let paired =
                         100.0 * median(rs.iter().zip(&beside).map(|(g, p)| g / p).collect());
                     let g = median(rs);
                     let share = 100.0 * g / peak_at(t);
+                    let split = if halved { "halves" } else { "product" };
                     if cli.json {
                         let row = json!({"section": "gemm", "threads": t, "batch": b,
-                            "shape": name, "path": path, "m": m, "k": k, "n": n, "gflops": g,
-                            "peak_percent": share, "beside_peak_percent": paired});
+                            "shape": name, "path": path, "split": split, "m": m, "k": k,
+                            "n": n, "gflops": g, "peak_percent": share,
+                            "beside_peak_percent": paired});
                         println!("{row}");
                     } else {
                         println!(
-                            "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5} {path:14} {g:7.1} GFLOP/s  {share:5.1} %  {paired:5.1} %"
+                            "threads={t} batch={b:5} {name:14} {m:5}x{k:5}x{n:5} {path:14} {split:7} {g:7.1} GFLOP/s  {share:5.1} %  {paired:5.1} %"
                         );
                     }
                 }
