@@ -242,7 +242,9 @@ fn main() -> Result<()> {
             for (shape, half) in gemm_shapes(b).into_iter().zip(gemm_shapes(b / 2)) {
                 let mut product = GemmCase::new(shape.clone());
                 let (mut first, mut second) = (GemmCase::new(half.clone()), GemmCase::new(half));
-                let flops = 2.0 * (shape.m * shape.k * shape.n) as f64;
+                // the halves' flops are their own (an odd batch's halves leave a column out)
+                let flops = |s: &GemmShape| 2.0 * (s.m * s.k * s.n) as f64;
+                let (whole_flops, halves_flops) = (flops(&shape), 2.0 * flops(&first.shape));
                 // the variants alternate, one product each per repetition, so the machine's
                 // drift between minutes falls on all; and each repetition measures the peak
                 // right before its products, so a share can be taken against the rate the
@@ -266,7 +268,8 @@ fn main() -> Result<()> {
                             }
                             // the first round warms the packing buffers and caches
                             if rep > 0 {
-                                rs.push(flops / t0.elapsed().as_secs_f64() / 1e9);
+                                let f = if halved { halves_flops } else { whole_flops };
+                                rs.push(f / t0.elapsed().as_secs_f64() / 1e9);
                             }
                         }
                         if rep > 0 {
