@@ -254,6 +254,78 @@ fn wait_for_clients(observer: &mut PolicyClient, n: u64) -> u64 {
     clients
 }
 
+/// A cleaner killed inside iceoryx2 0.10's cleanup of a dead client, after it removed a port's
+/// tag and before it removed the port, leaves that port registered with no tag; the next
+/// cleaner skips such a port and removes the node anyway, so the client's slot was lost for
+/// good (docs/RELIABILITY.md). The test removes the doomed client's port tags by hand (its
+/// ports keep their connections: the cleanup meets them as it would after the kill), then
+/// kills the client.
+#[test]
+fn a_dead_client_whose_port_tags_are_gone_is_still_cleaned_up() {
+    let env = IoxEnv::new("notag");
+    let (dir, file) = model_dir(14);
+    let log = logs();
+    let mut server = start_server(
+        &env,
+        dir.path(),
+        "t/nt",
+        "block",
+        &log.path().join("server.log"),
+    );
+    let mut observer = PolicyClient::connect("t/nt", &env.client_options(WaitMode::Block))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let mut doomed = Proc::spawn(
+        "doomed client",
+        check_client(&env, "t/nt", &file, 10_000_000, 15, "block"),
+        &log.path().join("doomed.log"),
+    );
+    assert_eq!(
+        wait_for_clients(&mut observer, 2),
+        2,
+        "the client never connected"
+    );
+    let config = srpo_wire::iceoryx_config(Some(&env.domain), Some(env.root()))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let doomed_pid = doomed.child.id() as i32;
+    let node = srpo_wire::leftovers::nodes(&config)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .into_iter()
+        .find(|n| creator_pid(n.id) == doomed_pid)
+        .unwrap_or_else(|| panic!("no node of the doomed client"));
+    let node_dir = node
+        .paths
+        .iter()
+        .find(|p| p.is_dir())
+        .unwrap_or_else(|| panic!("no directory in {node:?}"));
+    let tags: Vec<PathBuf> = std::fs::read_dir(node_dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().ends_with(".port_tag"))
+        .collect();
+    assert!(!tags.is_empty(), "no port tags in {node_dir:?}");
+    for t in &tags {
+        std::fs::remove_file(t).unwrap_or_else(|e| panic!("{t:?}: {e}"));
+    }
+    doomed.kill9();
+
+    let clients = wait_for_clients(&mut observer, 1);
+    let server_log = || std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
+    assert_eq!(
+        clients,
+        1,
+        "dead client still registered; server log:\n{}",
+        server_log()
+    );
+    drop(observer);
+    assert!(
+        server.terminate(HANG),
+        "no clean exit on SIGTERM:\n{}",
+        server_log()
+    );
+}
+
 /// A client killed between creating a shared-memory connection and sizing it leaves an empty
 /// one, and iceoryx2 0.10's cleanup of that client waits for it to be sized forever
 /// (docs/RELIABILITY.md): the server's cleanup thread hung, no later dead client got its slot

@@ -144,6 +144,48 @@ pub fn nodes(config: &Config) -> io::Result<Vec<NodeFiles>> {
     Ok(nodes.into_values().collect())
 }
 
+/// Where iceoryx2 keeps the tag of port `port` of node `node`:
+/// `NODE_DIR/<node>/<prefix><port><port_tag_suffix>`. A node's cleanup removes a port from its
+/// services only if it can remove this tag (below).
+pub fn port_tag_path(config: &Config, node: u128, port: u128) -> PathBuf {
+    let dir = PathBuf::from(OsStr::from_bytes(config.global.node_dir().as_bytes()));
+    let name = [
+        config.global.prefix.as_bytes(),
+        port.to_string().as_bytes(),
+        config.global.node.port_tag_suffix.as_bytes(),
+    ]
+    .concat();
+    dir.join(node.to_string()).join(OsStr::from_bytes(&name))
+}
+
+/// Puts back the tag of a port that a service still lists for node `node` after the tag went
+/// (an earlier cleaner removed it and was killed before it removed the port).
+///
+/// **Why.** iceoryx2 0.10's cleanup of a dead node skips every port whose tag it cannot remove
+/// (`PortCleanupAction::SkipPort`, an `AlreadyRemoved` tag included), leaves it registered, and
+/// removes the node all the same: the port's slot is lost for the service's lifetime. Only the
+/// name counts (the cleanup lists and removes tags by name), so an empty file does. Returns
+/// whether it put one back; `false` when the tag is there or the node's directory is gone (its
+/// cleanup is over; nothing on disk can bring the slot back).
+pub fn restore_port_tag(config: &Config, node: u128, port: u128) -> io::Result<bool> {
+    let tag = port_tag_path(config, node, port);
+    let Some(dir) = tag.parent() else {
+        return Ok(false);
+    };
+    if !dir.is_dir() {
+        return Ok(false);
+    }
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&tag)
+    {
+        Ok(_) => Ok(true),
+        Err(e) if e.kind() == ErrorKind::AlreadyExists => Ok(false),
+        Err(e) => Err(e),
+    }
+}
+
 /// The pid an iceoryx2 id (a node's or a port's) was made by: its `UniqueSystemId` holds it.
 pub fn creator_pid(id: u128) -> i32 {
     UniqueSystemId::from(id).pid().value()
@@ -366,5 +408,31 @@ mod tests {
         assert_eq!(by_path(&dead_peer).ids, vec![id_of(gone), ours]);
         assert!(by_path(&dead_peer).orphaned());
         assert!(!by_path(&live).orphaned());
+    }
+
+    #[test]
+    fn a_port_tag_is_where_iceoryx2_keeps_it_and_can_be_put_back() {
+        let (_root, config, node, _) = one_node("porttag1");
+        let event = node
+            .service_builder(&"porttag".try_into().unwrap_or_else(|e| panic!("{e:?}")))
+            .event()
+            .open_or_create()
+            .unwrap_or_else(|e| panic!("{e:?}"));
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .unwrap_or_else(|e| panic!("{e:?}"));
+        let (n, p) = (node.id().value(), notifier.id().value());
+        let tag = port_tag_path(&config, n, p);
+        assert!(tag.is_file(), "{tag:?} is not the notifier's tag");
+        assert!(!restore_port_tag(&config, n, p).unwrap_or_else(|e| panic!("{e}")));
+        std::fs::remove_file(&tag).unwrap_or_else(|e| panic!("{e}"));
+        assert!(restore_port_tag(&config, n, p).unwrap_or_else(|e| panic!("{e}")));
+        assert!(tag.is_file());
+        // a node whose directory is gone gets nothing back
+        assert!(!restore_port_tag(&config, n + 1, p).unwrap_or_else(|e| panic!("{e}")));
+        // the port's own drop removes the put-back tag as it would its own
+        drop(notifier);
+        assert!(!tag.exists());
     }
 }
