@@ -19,6 +19,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
@@ -543,7 +544,7 @@ impl PolicyClient {
     /// Forgets the connection if no server serves it any more (after a dead-node cleanup),
     /// so the next call reconnects.
     fn check_server(&mut self) -> ClientError {
-        self.node.try_cleanup_dead_nodes();
+        self.remove_dead_servers();
         let alive = self
             .conn
             .as_ref()
@@ -554,6 +555,29 @@ impl PolicyClient {
             self.conn = None;
             ClientError::ServerGone(self.names.policy.clone())
         }
+    }
+
+    /// Cleans up the dead nodes that hold a server port of the policy service, and no other:
+    /// a dead client is the server's to clean (`srpo_wire::iceoryx_config`), and a dead server
+    /// no living server cleans. Nodes another process is cleaning are left to it.
+    fn remove_dead_servers(&self) {
+        let Some(conn) = &self.conn else { return };
+        let mut servers = Vec::new();
+        conn.service.dynamic_config().list_servers(|s| {
+            servers.push(s.node_id);
+            CallbackProgression::Continue
+        });
+        if servers.is_empty() {
+            return;
+        }
+        let _ = Node::<ipc::Service>::list(self.node.config(), |state| {
+            if let NodeState::Dead(node) = state
+                && servers.contains(node.id())
+            {
+                let _ = node.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        });
     }
 
     /// One action for `obs`.

@@ -5,32 +5,92 @@
 //! concurrently, so a thread of ours does it as well as the serving thread did. It also removes
 //! what iceoryx2's cleanup never finishes ([`srpo_wire::leftovers`]): unsized shared memory,
 //! on which that cleanup would wait forever (and no dead client would get its slot back after),
-//! and half-removed nodes, which would pile up with every crash-looping client.
+//! and half-removed nodes, which would pile up with every crash-looping client. Before a dead
+//! node's cleanup it puts back the tags of the node's ports that our services still list and
+//! whose tags are gone ([`srpo_wire::leftovers::restore_port_tag`]): iceoryx2 would skip
+//! those ports and lose their slots for good.
 
 use std::collections::HashSet;
-use std::sync::Arc;
+use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use iceoryx2::identifiers::UniqueNodeId as NodeId;
 use iceoryx2::node::{NodeCleanupFailure, NodeState, NodeView};
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, request_response};
+
+/// A service of ours whose ports a dead node can hold: its ports listed by node, so that their
+/// tags can be put back before the node's cleanup.
+pub trait PortList: Send + Sync {
+    /// Calls `port` with the id of every port of `node` the service lists.
+    fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128));
+}
+
+impl<Req, ReqH, Resp, RespH> PortList
+    for request_response::PortFactory<ipc::Service, Req, ReqH, Resp, RespH>
+where
+    Req: Debug + IceoryxSend + ?Sized,
+    ReqH: Debug + ZeroCopySend,
+    Resp: Debug + IceoryxSend + ?Sized,
+    RespH: Debug + ZeroCopySend,
+{
+    fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128)) {
+        let dynamic = self.dynamic_config();
+        dynamic.list_clients(|c| {
+            if c.node_id == *node {
+                port(c.client_id.value());
+            }
+            CallbackProgression::Continue
+        });
+        dynamic.list_servers(|s| {
+            if s.node_id == *node {
+                port(s.server_id.value());
+            }
+            CallbackProgression::Continue
+        });
+    }
+}
+
+impl PortList for event::PortFactory<ipc::Service> {
+    fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128)) {
+        let dynamic = self.dynamic_config();
+        dynamic.list_notifiers(|n| {
+            if n.node_id == *node {
+                port(n.notifier_id.value());
+            }
+            CallbackProgression::Continue
+        });
+        dynamic.list_listeners(|l| {
+            if l.node_id == *node {
+                port(l.listener_id.value());
+            }
+            CallbackProgression::Continue
+        });
+    }
+}
+
+/// The server's services, given to the cleanup thread once they are open.
+pub type Services = Arc<OnceLock<Vec<Arc<dyn PortList>>>>;
 
 /// Cleans up once on the caller's thread (a killed predecessor still holds its port slots:
 /// call this before opening services), then starts the thread: a cleanup every `every` until
 /// `stop` is set and the thread unparked (it sleeps parked, so an idle server is not woken
-/// more often than it cleans). `None` (logged) if the thread cannot be started; the server
-/// then serves without reclaiming dead clients' slots.
+/// more often than it cleans). `services` is empty until the caller has opened them; from then
+/// on each cleanup puts back their lost port tags first. `None` (logged) if the thread cannot
+/// be started; the server then serves without reclaiming dead clients' slots.
 pub fn start(
     config: iceoryx2::config::Config,
     every: Duration,
+    services: Services,
     stop: Arc<AtomicBool>,
 ) -> Option<JoinHandle<()>> {
-    let known = clean(&config, &Seen::default());
+    let known = clean(&config, &services, &Seen::default());
     std::thread::Builder::new()
         .name("srpo-cleanup".into())
-        .spawn(move || run(&config, every, &stop, known))
+        .spawn(move || run(&config, every, &services, &stop, known))
         .map_err(|e| {
             tracing::error!(error = %e, "could not start the dead-client cleanup; dead clients keep their slots");
         })
@@ -38,7 +98,13 @@ pub fn start(
 }
 
 /// The thread's loop; `known` is what the last cleanup saw.
-fn run(config: &iceoryx2::config::Config, every: Duration, stop: &AtomicBool, mut known: Seen) {
+fn run(
+    config: &iceoryx2::config::Config,
+    every: Duration,
+    services: &Services,
+    stop: &AtomicBool,
+    mut known: Seen,
+) {
     let mut next = Instant::now() + every;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
@@ -47,7 +113,7 @@ fn run(config: &iceoryx2::config::Config, every: Duration, stop: &AtomicBool, mu
             continue;
         }
         next = now + every;
-        known = clean(config, &known);
+        known = clean(config, services, &known);
     }
 }
 
@@ -65,9 +131,9 @@ struct Seen {
 }
 
 /// One cleanup; returns what it saw.
-fn clean(config: &iceoryx2::config::Config, known: &Seen) -> Seen {
+fn clean(config: &iceoryx2::config::Config, services: &Services, known: &Seen) -> Seen {
     let mut dead = HashSet::new();
-    let (mut new, mut failed) = (0usize, 0usize);
+    let (mut new, mut failed, mut restored) = (0usize, 0usize, 0usize);
     let mut emptied = remove_unsized(config);
     let listed = Node::<ipc::Service>::list(config, |state| {
         if let NodeState::Dead(node) = state {
@@ -76,6 +142,7 @@ fn clean(config: &iceoryx2::config::Config, known: &Seen) -> Seen {
             // again right before: the node may have died since the look above, and its
             // cleanup would hang on what it left unsized
             emptied += remove_unsized(config);
+            restored += restore_port_tags(config, services, &id);
             // without waiting: a node another process is cleaning is that one's to finish,
             // and if it dies doing so, the next round takes over
             match node.try_remove_stale_resources() {
@@ -97,6 +164,12 @@ fn clean(config: &iceoryx2::config::Config, known: &Seen) -> Seen {
             "removed shared memory that dead processes left unsized"
         );
     }
+    if restored > 0 {
+        tracing::info!(
+            restored,
+            "put back port tags a killed cleanup had removed, so that their slots come back"
+        );
+    }
     if new > 0 {
         tracing::info!(new, failed, "removed dead nodes");
     } else if !dead.is_empty() {
@@ -108,6 +181,31 @@ fn clean(config: &iceoryx2::config::Config, known: &Seen) -> Seen {
         orphans,
         stuck,
     }
+}
+
+/// Puts back the tags of the ports that `services` list for the dead node `node` and whose tags
+/// are gone; returns how many.
+fn restore_port_tags(
+    config: &iceoryx2::config::Config,
+    services: &Services,
+    node: &NodeId,
+) -> usize {
+    let Some(services) = services.get() else {
+        return 0;
+    };
+    let mut restored = 0;
+    for service in services {
+        service.ports_of(
+            node,
+            &mut |port| match srpo_wire::leftovers::restore_port_tag(config, node.value(), port) {
+                Ok(put_back) => restored += usize::from(put_back),
+                Err(e) => {
+                    tracing::debug!(port, error = %e, "could not put a dead port's tag back");
+                }
+            },
+        );
+    }
+    restored
 }
 
 /// Removes the domain's unsized shared memory that names a gone process's port

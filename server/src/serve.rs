@@ -65,7 +65,7 @@ struct State {
     obs_dim: usize,
     act_dim: usize,
     wait: WaitMode,
-    policy_service: PolicyService,
+    policy_service: Arc<PolicyService>,
     server: PolicyServer,
     batch_server: BatchServer,
     /// The answer's values, for every request kind: `MAX_BATCH × act_dim`.
@@ -73,7 +73,7 @@ struct State {
     stream: Option<crate::stream::Stream>,
     status_server: StatusServer,
     wake_clients: Notifier<ipc::Service>,
-    wake_clients_service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    wake_clients_service: Arc<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>>,
     doorbells: DoorbellNames,
     ringer: Ringer,
     /// Time between the last two requests.
@@ -478,16 +478,22 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .create::<ipc::Service>()
         .map_err(ipc("creating the node"))?;
     // before opening our services: a killed predecessor's slots come back first
-    let cleaner =
-        crate::cleanup::start(node.config().clone(), config.cleanup_interval, stop.clone());
+    let services = crate::cleanup::Services::default();
+    let cleaner = crate::cleanup::start(
+        node.config().clone(),
+        config.cleanup_interval,
+        services.clone(),
+        stop.clone(),
+    );
+    let mut watched: Vec<Arc<dyn crate::cleanup::PortList>> = Vec::new();
     let names = ServiceNames::new(&config.service);
     let name = |s: &str| -> Result<ServiceName, ServeError> {
         s.try_into()
             .map_err(|e| ServeError::Config(format!("service name {s:?}: {e:?}")))
     };
     let attrs = policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
-    let policy_service = node
-        .service_builder(&name(&names.policy)?)
+    let policy_service = Arc::new(
+        node.service_builder(&name(&names.policy)?)
         .request_response::<[f32], PolicyResponse>()
         .request_user_header::<RequestHeader>()
         .max_clients(config.max_clients)
@@ -503,21 +509,26 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
                 "opening service {:?} (a service of that name with other dims or another protocol may still be held by clients): {e:?}",
                 names.policy
             ))
-        })?;
-    let batch_server = node
-        .service_builder(&name(&names.batch)?)
-        .request_response::<[f32], [f32]>()
-        .request_user_header::<BatchHeader>()
-        .response_user_header::<BatchResponseHeader>()
-        .max_clients(config.max_clients)
-        .max_servers(2)
-        .max_nodes(config.max_clients + 8)
-        .max_active_requests_per_client(2)
-        .max_loaned_requests(2)
-        .max_response_buffer_size(2)
-        .enable_fire_and_forget_requests(false)
-        .open_or_create_with_attributes(&attrs)
-        .map_err(ipc("opening the batch service"))?
+        })?,
+    );
+    watched.push(policy_service.clone());
+    let batch_service = Arc::new(
+        node.service_builder(&name(&names.batch)?)
+            .request_response::<[f32], [f32]>()
+            .request_user_header::<BatchHeader>()
+            .response_user_header::<BatchResponseHeader>()
+            .max_clients(config.max_clients)
+            .max_servers(2)
+            .max_nodes(config.max_clients + 8)
+            .max_active_requests_per_client(2)
+            .max_loaned_requests(2)
+            .max_response_buffer_size(2)
+            .enable_fire_and_forget_requests(false)
+            .open_or_create_with_attributes(&attrs)
+            .map_err(ipc("opening the batch service"))?,
+    );
+    watched.push(batch_service.clone());
+    let batch_server = batch_service
         .server_builder()
         .initial_max_slice_len(MAX_BATCH * act_dim)
         .create()
@@ -530,26 +541,43 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         }
         None => None,
     };
-    let status_server: StatusServer =
-        side_server(&node, &name(&names.status)?, config.max_clients, "status")?;
-    let control_server: ControlServer =
-        side_server(&node, &name(&names.control)?, config.max_clients, "control")?;
-    let wake_server_service = node
-        .service_builder(&name(&names.wake_server)?)
-        .event()
-        .max_notifiers(config.max_clients + 8)
-        .max_listeners(4)
-        .max_nodes(config.max_clients + 8)
-        .open_or_create()
-        .map_err(ipc("opening the wake-server event"))?;
-    let wake_clients_service = node
-        .service_builder(&name(&names.wake_clients)?)
-        .event()
-        .max_listeners(config.max_clients + 8)
-        .max_notifiers(4)
-        .max_nodes(config.max_clients + 8)
-        .open_or_create()
-        .map_err(ipc("opening the wake-clients event"))?;
+    let status_server: StatusServer = side_server(
+        &node,
+        &name(&names.status)?,
+        config.max_clients,
+        "status",
+        &mut watched,
+    )?;
+    let control_server: ControlServer = side_server(
+        &node,
+        &name(&names.control)?,
+        config.max_clients,
+        "control",
+        &mut watched,
+    )?;
+    let wake_server_service = Arc::new(
+        node.service_builder(&name(&names.wake_server)?)
+            .event()
+            .max_notifiers(config.max_clients + 8)
+            .max_listeners(4)
+            .max_nodes(config.max_clients + 8)
+            .open_or_create()
+            .map_err(ipc("opening the wake-server event"))?,
+    );
+    watched.push(wake_server_service.clone());
+    let wake_clients_service = Arc::new(
+        node.service_builder(&name(&names.wake_clients)?)
+            .event()
+            .max_listeners(config.max_clients + 8)
+            .max_notifiers(4)
+            .max_nodes(config.max_clients + 8)
+            .open_or_create()
+            .map_err(ipc("opening the wake-clients event"))?,
+    );
+    watched.push(wake_clients_service.clone());
+    // every service open: from now on each cleanup puts back the port tags a killed cleaner
+    // took (a second set cannot happen: this is the only one)
+    let _ = services.set(watched);
     let wake_clients = wake_clients_service
         .notifier_builder()
         .create()
@@ -628,18 +656,23 @@ fn side_server<Req, Resp>(
     name: &ServiceName,
     max_clients: usize,
     what: &str,
+    watched: &mut Vec<Arc<dyn crate::cleanup::PortList>>,
 ) -> Result<Server<ipc::Service, Req, (), Resp, ()>, ServeError>
 where
     Req: std::fmt::Debug + ZeroCopySend + Copy + 'static,
     Resp: std::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
-    node.service_builder(name)
-        .request_response::<Req, Resp>()
-        .max_clients(max_clients)
-        .max_servers(2)
-        .max_nodes(max_clients + 8)
-        .open_or_create()
-        .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?
+    let service = Arc::new(
+        node.service_builder(name)
+            .request_response::<Req, Resp>()
+            .max_clients(max_clients)
+            .max_servers(2)
+            .max_nodes(max_clients + 8)
+            .open_or_create()
+            .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?,
+    );
+    watched.push(service.clone());
+    service
         .server_builder()
         .create()
         .map_err(|e| ServeError::Ipc(format!("creating the {what} server port: {e:?}")))

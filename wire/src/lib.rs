@@ -437,11 +437,22 @@ impl ServiceNames {
 /// An iceoryx2 configuration for a *domain*: processes in different domains never see each
 /// other's services (iceoryx2's file prefix), and `root` relocates its files (tests use a
 /// private directory). `None` keeps iceoryx2's defaults.
+///
+/// No node of ours cleans dead nodes on its own creation, on opening a service or on its drop:
+/// the server is the domain's cleaner (its cleanup thread). A cleaner killed inside iceoryx2
+/// 0.10's cleanup can leave a dead client's port registered with its tag gone, and the next
+/// cleanup then loses that slot for good; the server puts such tags back first
+/// ([`leftovers::restore_port_tag`]), which a client starting up cannot do (it has not opened
+/// the services yet), and controllers that crash-loop at start-up were the cleaners most often
+/// killed (docs/RELIABILITY.md).
 pub fn iceoryx_config(
     domain: Option<&str>,
     root: Option<&std::path::Path>,
 ) -> Result<Config, String> {
     let mut config = Config::default();
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
     if let Some(d) = domain {
         config.global.prefix = format!("srpo_{d}_")
             .as_str()
