@@ -118,6 +118,7 @@ fn wire_layout() -> serde_json::Value {
         "max_obs": srpo_wire::MAX_OBS,
         "max_batch": srpo_wire::MAX_BATCH,
         "action_replay": srpo_wire::ACTION_REPLAY,
+        "server_node_name": srpo_wire::SERVER_NODE_NAME,
         "attributes": {
             "obs_dim": srpo_wire::attr::OBS_DIM,
             "act_dim": srpo_wire::attr::ACT_DIM,

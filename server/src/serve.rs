@@ -473,7 +473,11 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
     let iox = iceoryx_config(config.domain.as_deref(), config.iox_root.as_deref())
         .map_err(ServeError::Config)?;
     let node = NodeBuilder::new()
-        .name(&"srpo-server".try_into().map_err(ipc("node name"))?)
+        .name(
+            &srpo_wire::SERVER_NODE_NAME
+                .try_into()
+                .map_err(ipc("node name"))?,
+        )
         .config(&iox)
         .create::<ipc::Service>()
         .map_err(ipc("creating the node"))?;

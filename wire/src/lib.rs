@@ -37,6 +37,9 @@ pub const PROTOCOL_VERSION: u32 = 1;
 pub const MAX_ACT: usize = 64;
 /// Largest observation a request may carry.
 pub const MAX_OBS: usize = 65_536;
+/// The iceoryx2 node name of a server: a client that cannot list a service's server ports
+/// (the Python binding) finds a dead server's node by it, to clean that node and no other.
+pub const SERVER_NODE_NAME: &str = "srpo-server";
 
 /// Service attribute keys.
 pub mod attr {

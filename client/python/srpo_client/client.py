@@ -14,6 +14,7 @@ from .wire import (
     ATTR_PROTOCOL,
     MAX_ACT,
     PROTOCOL_VERSION,
+    SERVER_NODE_NAME,
     PolicyResponse,
     RequestHeader,
     Status,
@@ -30,14 +31,38 @@ def _ipc(what: str, e: Exception) -> errors.ClientError:
 def iceoryx_config(domain: Optional[str] = None, iox_root: Optional[str] = None):
     """The iceoryx2 configuration of a domain, as `srpo_wire::iceoryx_config` builds it:
     processes of different domains never see each other (`srpo_<domain>_` file prefix);
-    `iox_root` relocates iceoryx2's files."""
+    `iox_root` relocates iceoryx2's files; dead nodes are the server's to clean, not a
+    client's on start-up or exit (a client killed while cleaning can cost a dead client its
+    slot for good: docs/RELIABILITY.md)."""
     config = iox2.config.default()
+    config.global_cfg.node.cleanup_dead_nodes_on_creation = False
+    config.global_cfg.node.cleanup_dead_nodes_on_destruction = False
+    config.global_cfg.service.cleanup_dead_nodes_on_open = False
     if domain is not None:
         config.global_cfg.prefix = iox2.FileName.new(f"srpo_{domain}_")
     if iox_root is not None:
         root = str(iox_root)
         config.global_cfg.root_path = iox2.Path.new(root if root.endswith("/") else root + "/")
     return config
+
+
+def _remove_dead_servers(config):
+    """Cleans up dead server nodes (by name, `wire.SERVER_NODE_NAME`) and no other: a dead
+    server has no living server to clean it; a dead client is the server's to clean."""
+    try:
+        states = iox2.Node.list(iox2.ServiceType.Ipc, config)
+    except iox2.NodeListFailure:
+        return
+    for state in states:
+        if not isinstance(state, iox2.NodeState.Dead):
+            continue
+        view = state[0]
+        details = view.details
+        if details is not None and details.name.as_str() == SERVER_NODE_NAME:
+            try:
+                view.try_remove_stale_resources()
+            except iox2.NodeCleanupFailure:
+                pass  # another process is cleaning it, or the next check tries again
 
 
 def _delete_ports(ports):
@@ -236,7 +261,7 @@ class PolicyClient(_Closing):
 
     def _server_check(self) -> errors.ClientError:
         if self._node is not None:
-            self._node.try_cleanup_dead_nodes()
+            _remove_dead_servers(self._node.config)
         if self._svc is not None and self._svc.dynamic_config.number_of_servers > 0:
             return errors.Timeout(f"no answer within {self.timeout} s")
         self._release_ports()

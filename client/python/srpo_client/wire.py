@@ -11,6 +11,8 @@ PROTOCOL_VERSION = 1
 MAX_ACT = 64
 #: Largest observation a request may carry.
 MAX_OBS = 65_536
+#: The iceoryx2 node name of a server (`srpo_wire::SERVER_NODE_NAME`).
+SERVER_NODE_NAME = "srpo-server"
 
 #: Service attribute keys.
 ATTR_OBS_DIM = "srpo.obs_dim"

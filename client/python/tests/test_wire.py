@@ -34,6 +34,7 @@ def test_constants_and_status_codes_match():
     assert wire.MAX_OBS == layout["max_obs"]
     assert wire.MAX_BATCH == layout["max_batch"]
     assert wire.ACTION_REPLAY == layout["action_replay"]
+    assert wire.SERVER_NODE_NAME == layout["server_node_name"]
     assert (wire.ATTR_OBS_DIM, wire.ATTR_ACT_DIM, wire.ATTR_PROTOCOL) == (
         layout["attributes"]["obs_dim"], layout["attributes"]["act_dim"], layout["attributes"]["protocol"])
     assert {v: k for k, v in wire.Status.NAMES.items()} == layout["statuses"]
