@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::identifiers::UniqueNodeId as NodeId;
 use iceoryx2::node::{NodeCleanupFailure, NodeState, NodeView};
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::{event, request_response};
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 
 /// A service of ours whose ports a dead node can hold: its ports listed by node, so that their
 /// tags can be put back before the node's cleanup.
@@ -66,6 +66,28 @@ impl PortList for event::PortFactory<ipc::Service> {
         dynamic.list_listeners(|l| {
             if l.node_id == *node {
                 port(l.listener_id.value());
+            }
+            CallbackProgression::Continue
+        });
+    }
+}
+
+impl<Payload, Header> PortList for publish_subscribe::PortFactory<ipc::Service, Payload, Header>
+where
+    Payload: Debug + IceoryxSend + ?Sized,
+    Header: Debug + ZeroCopySend,
+{
+    fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128)) {
+        let dynamic = self.dynamic_config();
+        dynamic.list_publishers(|p| {
+            if p.node_id == *node {
+                port(p.publisher_id.value());
+            }
+            CallbackProgression::Continue
+        });
+        dynamic.list_subscribers(|s| {
+            if s.node_id == *node {
+                port(s.subscriber_id.value());
             }
             CallbackProgression::Continue
         });

@@ -539,7 +539,14 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .map_err(ipc("creating the batch server port"))?;
     let stream = match &config.stream {
         Some(sc) => {
-            let s = crate::stream::Stream::open(&node, sc, obs_dim, act_dim, counters.clone())?;
+            let s = crate::stream::Stream::open(
+                &node,
+                sc,
+                obs_dim,
+                act_dim,
+                counters.clone(),
+                &mut watched,
+            )?;
             tracing::info!(obs_topic = %sc.obs_topic, action_topic = %sc.action_topic, history = sc.history, "streaming");
             Some(s)
         }

@@ -64,9 +64,9 @@ struct Last {
 pub(crate) struct Stream {
     subscriber: Subscriber<ipc::Service, [f32], ObservationHeader>,
     publisher: Publisher<ipc::Service, [f32], ActionHeader>,
-    actions_service: publish_subscribe::PortFactory<ipc::Service, [f32], ActionHeader>,
-    obs_wake_service: event::PortFactory<ipc::Service>,
-    actions_wake_service: event::PortFactory<ipc::Service>,
+    actions_service: Arc<publish_subscribe::PortFactory<ipc::Service, [f32], ActionHeader>>,
+    obs_wake_service: Arc<event::PortFactory<ipc::Service>>,
+    actions_wake_service: Arc<event::PortFactory<ipc::Service>>,
     wake_subscribers: Notifier<ipc::Service>,
     last: HashMap<u64, Last>,
     history: usize,
@@ -84,13 +84,15 @@ fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
 }
 
 impl Stream {
-    /// Opens (or creates) the topics and their events.
+    /// Opens (or creates) the topics and their events, adding them to `watched` (the services
+    /// whose dead ports the cleanup looks after: [`crate::cleanup::PortList`]).
     pub(crate) fn open(
         node: &Node<ipc::Service>,
         config: &StreamConfig,
         obs_dim: usize,
         act_dim: usize,
         counters: Arc<Counters>,
+        watched: &mut Vec<Arc<dyn crate::cleanup::PortList>>,
     ) -> Result<Self, ServeError> {
         let names = StreamNames::new(&config.obs_topic, &config.action_topic);
         let name = |s: &str| -> Result<ServiceName, ServeError> {
@@ -107,33 +109,40 @@ impl Stream {
                 .max_listeners(listeners)
                 .max_nodes(n + 4)
                 .open_or_create()
+                .map(Arc::new)
                 .map_err(ipc("opening a stream event"))
         };
         let obs_wake_service = event(&names.obs_wake, n, 4)?;
         let actions_wake_service = event(&names.actions_wake, 4, n)?;
-        let obs_service = node
-            .service_builder(&name(&names.obs)?)
-            .publish_subscribe::<[f32]>()
-            .user_header::<ObservationHeader>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(config.obs_buffer)
-            .max_publishers(n)
-            .max_subscribers(2)
-            .max_nodes(n + 4)
-            .open_or_create_with_attributes(&attrs)
-            .map_err(ipc(
-                "opening the observation topic (another server's, of other dims?)",
-            ))?;
-        let actions_service = node
-            .service_builder(&name(&names.actions)?)
-            .publish_subscribe::<[f32]>()
-            .user_header::<ActionHeader>()
-            .subscriber_max_buffer_size(config.action_buffer)
-            .max_publishers(2)
-            .max_subscribers(n)
-            .max_nodes(n + 4)
-            .open_or_create_with_attributes(&attrs)
-            .map_err(ipc("opening the action topic"))?;
+        let obs_service = Arc::new(
+            node.service_builder(&name(&names.obs)?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<ObservationHeader>()
+                .enable_safe_overflow(false)
+                .subscriber_max_buffer_size(config.obs_buffer)
+                .max_publishers(n)
+                .max_subscribers(2)
+                .max_nodes(n + 4)
+                .open_or_create_with_attributes(&attrs)
+                .map_err(ipc(
+                    "opening the observation topic (another server's, of other dims?)",
+                ))?,
+        );
+        let actions_service = Arc::new(
+            node.service_builder(&name(&names.actions)?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<ActionHeader>()
+                .subscriber_max_buffer_size(config.action_buffer)
+                .max_publishers(2)
+                .max_subscribers(n)
+                .max_nodes(n + 4)
+                .open_or_create_with_attributes(&attrs)
+                .map_err(ipc("opening the action topic"))?,
+        );
+        watched.push(obs_wake_service.clone());
+        watched.push(actions_wake_service.clone());
+        watched.push(obs_service.clone());
+        watched.push(actions_service.clone());
         let wake_subscribers = actions_wake_service
             .notifier_builder()
             .create()

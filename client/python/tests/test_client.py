@@ -66,6 +66,19 @@ def test_no_server_is_a_clean_server_gone_and_a_dead_one_too(server, iox):
         c.act(np.zeros(11))
 
 
+def test_a_client_cleans_up_a_killed_server_and_reads_server_gone(server):
+    # kill -9 leaves the server's port registered; the client's first timeout cleans up the
+    # dead server's node (clients clean dead servers only) and then sees no server
+    s = server()
+    c = s.client(timeout=0.2)
+    c.act(np.zeros(11))
+    s.proc.kill()
+    s.proc.wait()
+    with pytest.raises(srpo_client.ServerGone):
+        c.act(np.zeros(11))
+    c.close()
+
+
 def test_srpo_ping_reports_percentiles(server):
     import json
     import subprocess
