@@ -91,8 +91,8 @@ fn killed_clients_servers_and_trainers_lose_nothing() {
         "1",
     ]);
     assert_eq!(u(&r, "lost"), 0);
-    // every killed client's slot back, whatever the instant of the kill (half of them within
-    // the first 40 ms: start-up and connect)
+    // every killed client's slot back, whatever the instant of the kill (every other one in
+    // a window that follows the time to connect: start-up and connect)
     assert_eq!(u(&r, "clients_registered_after"), u(&r, "clients_alive"));
     // and nothing left that iceoryx2's own cleanup never finishes (half-removed nodes, unsized
     // shared memory: srpo_wire::leftovers)
@@ -103,6 +103,9 @@ fn killed_clients_servers_and_trainers_lose_nothing() {
         u(&r, "killed_before_connected") + u(&r, "killed_after_connected"),
         30
     );
+    // some inside start-up and connect (about a quarter; none in 15 tries would take a
+    // window that no longer follows the time to connect)
+    assert!(u(&r, "killed_before_connected") > 0, "{r}");
     assert_eq!(u(&r, "broken_visible_files"), 0);
     assert_eq!(u(&r, "server_rejected_files"), 0);
     assert_eq!(r["recovery_ms"].as_array().map(Vec::len), Some(3));

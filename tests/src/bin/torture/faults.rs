@@ -270,24 +270,37 @@ pub fn run(rig: &Rig, plan: FaultPlan, seed: u64) -> Result<FaultReport, String>
     r.shm_files_start = shm_files(&rig.env.domain);
 
     eprintln!("faults: {} client kills", plan.client_kills);
+    // every other kill early: in process start-up and connect (node, port and doorbell
+    // creation), where a kill leaves half-made resources if any instant does. How long that
+    // takes depends on the machine (a few ms here since clients stopped cleaning the domain
+    // first), so the early window follows it: it shrinks after an early kill that came too
+    // late and grows after one that came before `connected`, and settles near twice the time
+    // to connect, where about half the early kills land inside it
+    let mut early = Duration::from_millis(40);
     for i in 0..plan.client_kills {
         let id = 1000 + u64::from(i);
         let mut doomed = rig.doomed_client(id);
-        // every other kill within the first 40 ms: process start-up and connect (node, port
-        // and doorbell creation), where a kill leaves half-made resources if any instant does
-        let latest = if i % 2 == 0 { 40 } else { 400 };
-        std::thread::sleep(between(
-            &mut rng,
-            Duration::ZERO,
-            Duration::from_millis(latest),
-        ));
+        let latest = if i % 2 == 0 {
+            early
+        } else {
+            Duration::from_millis(400)
+        };
+        std::thread::sleep(between(&mut rng, Duration::ZERO, latest));
         doomed.kill9();
         r.client_kills += 1;
         let log = std::fs::read_to_string(rig.doomed_log(id)).unwrap_or_default();
-        if log.contains("check_client: connected") {
+        let connected = log.contains("check_client: connected");
+        if connected {
             r.killed_after_connected += 1;
         } else {
             r.killed_before_connected += 1;
+        }
+        if i % 2 == 0 {
+            early = if connected {
+                (early * 4 / 5).max(Duration::from_millis(1))
+            } else {
+                (early * 5 / 4).min(Duration::from_millis(400))
+            };
         }
     }
     let mut prober = rig.observer_with_timeout(Duration::from_millis(5))?;
