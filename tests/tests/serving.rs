@@ -254,6 +254,78 @@ fn wait_for_clients(observer: &mut PolicyClient, n: u64) -> u64 {
     clients
 }
 
+/// A server in a domain of its own, an observer client, and a doomed client process connected
+/// to it: a kill scenario's start.
+struct DoomedRig {
+    env: IoxEnv,
+    _models: tempfile::TempDir,
+    log: tempfile::TempDir,
+    server: Proc,
+    observer: PolicyClient,
+    doomed: Proc,
+}
+
+impl DoomedRig {
+    /// Starts it on `service` (model `version`, the doomed client's seed `seed`); returns once
+    /// the server counts both clients.
+    fn start(tag: &str, service: &str, version: u64, seed: u64) -> Self {
+        let env = IoxEnv::new(tag);
+        let (models, file) = model_dir(version);
+        let log = logs();
+        let server = start_server(
+            &env,
+            models.path(),
+            service,
+            "block",
+            &log.path().join("server.log"),
+        );
+        let mut observer = PolicyClient::connect(service, &env.client_options(WaitMode::Block))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let doomed = Proc::spawn(
+            "doomed client",
+            check_client(&env, service, &file, 10_000_000, seed, "block"),
+            &log.path().join("doomed.log"),
+        );
+        assert_eq!(
+            wait_for_clients(&mut observer, 2),
+            2,
+            "the client never connected"
+        );
+        DoomedRig {
+            env,
+            _models: models,
+            log,
+            server,
+            observer,
+            doomed,
+        }
+    }
+
+    fn server_log(&self) -> String {
+        std::fs::read_to_string(self.log.path().join("server.log")).unwrap_or_default()
+    }
+
+    /// Kills the doomed client and waits for the server to count the observer alone.
+    fn kill_and_expect_reclaimed(&mut self) {
+        self.doomed.kill9();
+        let clients = wait_for_clients(&mut self.observer, 1);
+        assert_eq!(
+            clients,
+            1,
+            "dead client still registered; server log:\n{}",
+            self.server_log()
+        );
+    }
+
+    /// The server stops cleanly on SIGTERM.
+    fn stop(mut self) {
+        drop(self.observer);
+        let stopped = self.server.terminate(HANG);
+        let log = std::fs::read_to_string(self.log.path().join("server.log")).unwrap_or_default();
+        assert!(stopped, "no clean exit on SIGTERM:\n{log}");
+    }
+}
+
 /// A cleaner killed inside iceoryx2 0.10's cleanup of a dead client, after it removed a port's
 /// tag and before it removed the port, leaves that port registered with no tag; the next
 /// cleaner skips such a port and removes the node anyway, so the client's slot was lost for
@@ -262,31 +334,10 @@ fn wait_for_clients(observer: &mut PolicyClient, n: u64) -> u64 {
 /// kills the client.
 #[test]
 fn a_dead_client_whose_port_tags_are_gone_is_still_cleaned_up() {
-    let env = IoxEnv::new("notag");
-    let (dir, file) = model_dir(14);
-    let log = logs();
-    let mut server = start_server(
-        &env,
-        dir.path(),
-        "t/nt",
-        "block",
-        &log.path().join("server.log"),
-    );
-    let mut observer = PolicyClient::connect("t/nt", &env.client_options(WaitMode::Block))
+    let mut rig = DoomedRig::start("notag", "t/nt", 14, 15);
+    let config = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root()))
         .unwrap_or_else(|e| panic!("{e}"));
-    let mut doomed = Proc::spawn(
-        "doomed client",
-        check_client(&env, "t/nt", &file, 10_000_000, 15, "block"),
-        &log.path().join("doomed.log"),
-    );
-    assert_eq!(
-        wait_for_clients(&mut observer, 2),
-        2,
-        "the client never connected"
-    );
-    let config = srpo_wire::iceoryx_config(Some(&env.domain), Some(env.root()))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let doomed_pid = doomed.child.id() as i32;
+    let doomed_pid = rig.doomed.child.id() as i32;
     let node = srpo_wire::leftovers::nodes(&config)
         .unwrap_or_else(|e| panic!("{e}"))
         .into_iter()
@@ -308,22 +359,8 @@ fn a_dead_client_whose_port_tags_are_gone_is_still_cleaned_up() {
     for t in &tags {
         std::fs::remove_file(t).unwrap_or_else(|e| panic!("{t:?}: {e}"));
     }
-    doomed.kill9();
-
-    let clients = wait_for_clients(&mut observer, 1);
-    let server_log = || std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
-    assert_eq!(
-        clients,
-        1,
-        "dead client still registered; server log:\n{}",
-        server_log()
-    );
-    drop(observer);
-    assert!(
-        server.terminate(HANG),
-        "no clean exit on SIGTERM:\n{}",
-        server_log()
-    );
+    rig.kill_and_expect_reclaimed();
+    rig.stop();
 }
 
 /// A client killed between creating a shared-memory connection and sizing it leaves an empty
@@ -333,32 +370,11 @@ fn a_dead_client_whose_port_tags_are_gone_is_still_cleaned_up() {
 /// leaves the empty connection itself, next to the client's real ones, then kills the client.
 #[test]
 fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
-    let env = IoxEnv::new("unsized");
-    let (dir, file) = model_dir(12);
-    let log = logs();
-    let mut server = start_server(
-        &env,
-        dir.path(),
-        "t/us",
-        "block",
-        &log.path().join("server.log"),
-    );
-    let mut observer = PolicyClient::connect("t/us", &env.client_options(WaitMode::Block))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let mut doomed = Proc::spawn(
-        "doomed client",
-        check_client(&env, "t/us", &file, 10_000_000, 13, "block"),
-        &log.path().join("doomed.log"),
-    );
-    assert_eq!(
-        wait_for_clients(&mut observer, 2),
-        2,
-        "the client never connected"
-    );
+    let mut rig = DoomedRig::start("unsized", "t/us", 12, 13);
     // one of the doomed client's connections, its port's id (which holds its pid) kept and the
     // peer's changed: a connection nobody sized
-    let prefix = format!("srpo_{}_", env.domain);
-    let doomed_pid = doomed.child.id() as i32;
+    let prefix = format!("srpo_{}_", rig.env.domain);
+    let doomed_pid = rig.doomed.child.id() as i32;
     let template = std::fs::read_dir("/dev/shm")
         .into_iter()
         .flatten()
@@ -392,23 +408,9 @@ fn a_client_killed_while_sizing_its_shared_memory_is_still_cleaned_up() {
     std::fs::File::create(&empty).unwrap_or_else(|e| panic!("{empty:?}: {e}"));
     std::fs::set_permissions(&empty, std::fs::Permissions::from_mode(0o200))
         .unwrap_or_else(|e| panic!("{e}"));
-    doomed.kill9();
-
-    let clients = wait_for_clients(&mut observer, 1);
-    let server_log = || std::fs::read_to_string(log.path().join("server.log")).unwrap_or_default();
-    assert_eq!(
-        clients,
-        1,
-        "dead client still registered; server log:\n{}",
-        server_log()
-    );
+    rig.kill_and_expect_reclaimed();
     assert!(!empty.exists(), "{empty:?} left");
-    drop(observer);
-    assert!(
-        server.terminate(HANG),
-        "no clean exit on SIGTERM:\n{}",
-        server_log()
-    );
+    rig.stop();
 }
 
 #[test]
