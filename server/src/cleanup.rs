@@ -20,6 +20,9 @@ use std::time::{Duration, Instant};
 use iceoryx2::identifiers::UniqueNodeId as NodeId;
 use iceoryx2::node::{NodeCleanupFailure, NodeState, NodeView};
 use iceoryx2::prelude::*;
+use iceoryx2::service::dynamic_config::event::{ListenerDetails, NotifierDetails};
+use iceoryx2::service::dynamic_config::publish_subscribe::{PublisherDetails, SubscriberDetails};
+use iceoryx2::service::dynamic_config::request_response::{ClientDetails, ServerDetails};
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 
 /// A service of ours whose ports a dead node can hold: its ports listed by node, so that their
@@ -27,6 +30,22 @@ use iceoryx2::service::port_factory::{event, publish_subscribe, request_response
 pub trait PortList: Send + Sync {
     /// Calls `port` with the id of every port of `node` the service lists.
     fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128));
+}
+
+/// A port list's callback that hands `port` the id of each entry of `node`; `entry` reads an
+/// entry's node and port ids.
+fn of_node<'a, D: 'a>(
+    node: &'a NodeId,
+    port: &'a mut dyn FnMut(u128),
+    entry: fn(&D) -> (NodeId, u128),
+) -> impl FnMut(&D) -> CallbackProgression + 'a {
+    move |d| {
+        let (owner, id) = entry(d);
+        if owner == *node {
+            port(id);
+        }
+        CallbackProgression::Continue
+    }
 }
 
 impl<Req, ReqH, Resp, RespH> PortList
@@ -39,36 +58,24 @@ where
 {
     fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128)) {
         let dynamic = self.dynamic_config();
-        dynamic.list_clients(|c| {
-            if c.node_id == *node {
-                port(c.client_id.value());
-            }
-            CallbackProgression::Continue
-        });
-        dynamic.list_servers(|s| {
-            if s.node_id == *node {
-                port(s.server_id.value());
-            }
-            CallbackProgression::Continue
-        });
+        dynamic.list_clients(of_node(node, port, |c: &ClientDetails| {
+            (c.node_id, c.client_id.value())
+        }));
+        dynamic.list_servers(of_node(node, port, |s: &ServerDetails| {
+            (s.node_id, s.server_id.value())
+        }));
     }
 }
 
 impl PortList for event::PortFactory<ipc::Service> {
     fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128)) {
         let dynamic = self.dynamic_config();
-        dynamic.list_notifiers(|n| {
-            if n.node_id == *node {
-                port(n.notifier_id.value());
-            }
-            CallbackProgression::Continue
-        });
-        dynamic.list_listeners(|l| {
-            if l.node_id == *node {
-                port(l.listener_id.value());
-            }
-            CallbackProgression::Continue
-        });
+        dynamic.list_notifiers(of_node(node, port, |n: &NotifierDetails| {
+            (n.node_id, n.notifier_id.value())
+        }));
+        dynamic.list_listeners(of_node(node, port, |l: &ListenerDetails| {
+            (l.node_id, l.listener_id.value())
+        }));
     }
 }
 
@@ -79,23 +86,35 @@ where
 {
     fn ports_of(&self, node: &NodeId, port: &mut dyn FnMut(u128)) {
         let dynamic = self.dynamic_config();
-        dynamic.list_publishers(|p| {
-            if p.node_id == *node {
-                port(p.publisher_id.value());
-            }
-            CallbackProgression::Continue
-        });
-        dynamic.list_subscribers(|s| {
-            if s.node_id == *node {
-                port(s.subscriber_id.value());
-            }
-            CallbackProgression::Continue
-        });
+        dynamic.list_publishers(of_node(node, port, |p: &PublisherDetails| {
+            (p.node_id, p.publisher_id.value())
+        }));
+        dynamic.list_subscribers(of_node(node, port, |s: &SubscriberDetails| {
+            (s.node_id, s.subscriber_id.value())
+        }));
     }
 }
 
 /// The server's services, given to the cleanup thread once they are open.
 pub type Services = Arc<OnceLock<Vec<Arc<dyn PortList>>>>;
+
+/// The services a server opens, collected as they open so that none is left unwatched.
+#[derive(Default)]
+pub struct Watched(Vec<Arc<dyn PortList>>);
+
+impl Watched {
+    /// `service`, shared, its ports looked after from [`Watched::publish`] on.
+    pub fn add<S: PortList + 'static>(&mut self, service: S) -> Arc<S> {
+        let service = Arc::new(service);
+        self.0.push(service.clone());
+        service
+    }
+
+    /// Gives the collected services to the cleanup thread (once: a second call is ignored).
+    pub fn publish(self, services: &Services) {
+        let _ = services.set(self.0);
+    }
+}
 
 /// Cleans up once on the caller's thread (a killed predecessor still holds its port slots:
 /// call this before opening services), then starts the thread: a cleanup every `every` until

@@ -489,14 +489,14 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         services.clone(),
         stop.clone(),
     );
-    let mut watched: Vec<Arc<dyn crate::cleanup::PortList>> = Vec::new();
+    let mut watched = crate::cleanup::Watched::default();
     let names = ServiceNames::new(&config.service);
     let name = |s: &str| -> Result<ServiceName, ServeError> {
         s.try_into()
             .map_err(|e| ServeError::Config(format!("service name {s:?}: {e:?}")))
     };
     let attrs = policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
-    let policy_service = Arc::new(
+    let policy_service = watched.add(
         node.service_builder(&name(&names.policy)?)
         .request_response::<[f32], PolicyResponse>()
         .request_user_header::<RequestHeader>()
@@ -515,8 +515,7 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
             ))
         })?,
     );
-    watched.push(policy_service.clone());
-    let batch_service = Arc::new(
+    let batch_service = watched.add(
         node.service_builder(&name(&names.batch)?)
             .request_response::<[f32], [f32]>()
             .request_user_header::<BatchHeader>()
@@ -531,7 +530,6 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
             .open_or_create_with_attributes(&attrs)
             .map_err(ipc("opening the batch service"))?,
     );
-    watched.push(batch_service.clone());
     let batch_server = batch_service
         .server_builder()
         .initial_max_slice_len(MAX_BATCH * act_dim)
@@ -566,29 +564,22 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         "control",
         &mut watched,
     )?;
-    let wake_server_service = Arc::new(
-        node.service_builder(&name(&names.wake_server)?)
-            .event()
-            .max_notifiers(config.max_clients + 8)
-            .max_listeners(4)
-            .max_nodes(config.max_clients + 8)
-            .open_or_create()
-            .map_err(ipc("opening the wake-server event"))?,
-    );
-    watched.push(wake_server_service.clone());
-    let wake_clients_service = Arc::new(
-        node.service_builder(&name(&names.wake_clients)?)
-            .event()
-            .max_listeners(config.max_clients + 8)
-            .max_notifiers(4)
-            .max_nodes(config.max_clients + 8)
-            .open_or_create()
-            .map_err(ipc("opening the wake-clients event"))?,
-    );
-    watched.push(wake_clients_service.clone());
+    let peers = config.max_clients + 8;
+    let wake_server_service = watched.add(event_service(
+        &node,
+        &name(&names.wake_server)?,
+        (peers, 4, peers),
+        "the wake-server event",
+    )?);
+    let wake_clients_service = watched.add(event_service(
+        &node,
+        &name(&names.wake_clients)?,
+        (4, peers, peers),
+        "the wake-clients event",
+    )?);
     // every service open: from now on each cleanup puts back the port tags a killed cleaner
-    // took (a second set cannot happen: this is the only one)
-    let _ = services.set(watched);
+    // took
+    watched.publish(&services);
     let wake_clients = wake_clients_service
         .notifier_builder()
         .create()
@@ -667,26 +658,42 @@ fn side_server<Req, Resp>(
     name: &ServiceName,
     max_clients: usize,
     what: &str,
-    watched: &mut Vec<Arc<dyn crate::cleanup::PortList>>,
+    watched: &mut crate::cleanup::Watched,
 ) -> Result<Server<ipc::Service, Req, (), Resp, ()>, ServeError>
 where
     Req: std::fmt::Debug + ZeroCopySend + Copy + 'static,
     Resp: std::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
-    let service = Arc::new(
-        node.service_builder(name)
-            .request_response::<Req, Resp>()
-            .max_clients(max_clients)
-            .max_servers(2)
-            .max_nodes(max_clients + 8)
-            .open_or_create()
-            .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?,
-    );
-    watched.push(service.clone());
-    service
+    let service = node
+        .service_builder(name)
+        .request_response::<Req, Resp>()
+        .max_clients(max_clients)
+        .max_servers(2)
+        .max_nodes(max_clients + 8)
+        .open_or_create()
+        .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?;
+    watched
+        .add(service)
         .server_builder()
         .create()
         .map_err(|e| ServeError::Ipc(format!("creating the {what} server port: {e:?}")))
+}
+
+/// An event service with room for `notifiers`, `listeners` and `nodes`; `what` names it in
+/// the error.
+pub(crate) fn event_service(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    (notifiers, listeners, nodes): (usize, usize, usize),
+    what: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, ServeError> {
+    node.service_builder(name)
+        .event()
+        .max_notifiers(notifiers)
+        .max_listeners(listeners)
+        .max_nodes(nodes)
+        .open_or_create()
+        .map_err(|e| ServeError::Ipc(format!("opening {what}: {e:?}")))
 }
 
 fn spin_loop(

@@ -92,7 +92,7 @@ impl Stream {
         obs_dim: usize,
         act_dim: usize,
         counters: Arc<Counters>,
-        watched: &mut Vec<Arc<dyn crate::cleanup::PortList>>,
+        watched: &mut crate::cleanup::Watched,
     ) -> Result<Self, ServeError> {
         let names = StreamNames::new(&config.obs_topic, &config.action_topic);
         let name = |s: &str| -> Result<ServiceName, ServeError> {
@@ -102,19 +102,11 @@ impl Stream {
         let attrs = srpo_wire::policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
         let n = config.max_ports;
         // the events before the topics: a client that sees a topic finds its event too
-        let event = |s: &str, notifiers: usize, listeners: usize| {
-            node.service_builder(&name(s)?)
-                .event()
-                .max_notifiers(notifiers)
-                .max_listeners(listeners)
-                .max_nodes(n + 4)
-                .open_or_create()
-                .map(Arc::new)
-                .map_err(ipc("opening a stream event"))
-        };
-        let obs_wake_service = event(&names.obs_wake, n, 4)?;
-        let actions_wake_service = event(&names.actions_wake, 4, n)?;
-        let obs_service = Arc::new(
+        let event =
+            |s: &str, ports| crate::serve::event_service(node, &name(s)?, ports, "a stream event");
+        let obs_wake_service = watched.add(event(&names.obs_wake, (n, 4, n + 4))?);
+        let actions_wake_service = watched.add(event(&names.actions_wake, (4, n, n + 4))?);
+        let obs_service = watched.add(
             node.service_builder(&name(&names.obs)?)
                 .publish_subscribe::<[f32]>()
                 .user_header::<ObservationHeader>()
@@ -128,7 +120,7 @@ impl Stream {
                     "opening the observation topic (another server's, of other dims?)",
                 ))?,
         );
-        let actions_service = Arc::new(
+        let actions_service = watched.add(
             node.service_builder(&name(&names.actions)?)
                 .publish_subscribe::<[f32]>()
                 .user_header::<ActionHeader>()
@@ -139,10 +131,6 @@ impl Stream {
                 .open_or_create_with_attributes(&attrs)
                 .map_err(ipc("opening the action topic"))?,
         );
-        watched.push(obs_wake_service.clone());
-        watched.push(actions_wake_service.clone());
-        watched.push(obs_service.clone());
-        watched.push(actions_service.clone());
         let wake_subscribers = actions_wake_service
             .notifier_builder()
             .create()
