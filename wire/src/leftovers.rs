@@ -148,14 +148,18 @@ pub fn nodes(config: &Config) -> io::Result<Vec<NodeFiles>> {
 /// `NODE_DIR/<node>/<prefix><port><port_tag_suffix>`. A node's cleanup removes a port from its
 /// services only if it can remove this tag (below).
 pub fn port_tag_path(config: &Config, node: u128, port: u128) -> PathBuf {
-    let dir = PathBuf::from(OsStr::from_bytes(config.global.node_dir().as_bytes()));
     let name = [
         config.global.prefix.as_bytes(),
         port.to_string().as_bytes(),
         config.global.node.port_tag_suffix.as_bytes(),
     ]
     .concat();
-    dir.join(node.to_string()).join(OsStr::from_bytes(&name))
+    node_details_dir(config, node).join(OsStr::from_bytes(&name))
+}
+
+/// `NODE_DIR/<node>/`: node `node`'s details and tags.
+fn node_details_dir(config: &Config, node: u128) -> PathBuf {
+    PathBuf::from(OsStr::from_bytes(config.global.node_dir().as_bytes())).join(node.to_string())
 }
 
 /// Puts back the tag of a port that a service still lists for node `node` after the tag went
@@ -168,13 +172,10 @@ pub fn port_tag_path(config: &Config, node: u128, port: u128) -> PathBuf {
 /// whether it put one back; `false` when the tag is there or the node's directory is gone (its
 /// cleanup is over; nothing on disk can bring the slot back).
 pub fn restore_port_tag(config: &Config, node: u128, port: u128) -> io::Result<bool> {
-    let tag = port_tag_path(config, node, port);
-    let Some(dir) = tag.parent() else {
-        return Ok(false);
-    };
-    if !dir.is_dir() {
+    if !node_details_dir(config, node).is_dir() {
         return Ok(false);
     }
+    let tag = port_tag_path(config, node, port);
     match std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
