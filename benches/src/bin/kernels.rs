@@ -10,8 +10,9 @@
 //! repetitions' shares): on a shared machine the rate moves within a minute, and the
 //! register-only loop does not feel a neighbour's cache traffic that the GEMM does. On two
 //! threads or more each shape is also timed as the behaviour step runs it there: two half-batch
-//! products side by side, each on its own thread (`split` "halves", against "product": one
-//! product split over the pool).
+//! products side by side, each on its own thread, reading one weight matrix where the layer's
+//! weights are an operand (`split` "halves", against "product": one product split over the
+//! pool).
 #![forbid(unsafe_code)]
 
 use std::time::Instant;
@@ -118,22 +119,26 @@ struct GemmShape {
     n: usize,
     /// Whether op(a) and op(b) are the stored matrices' transposes.
     transposed: (bool, bool),
+    /// Whether op(a) is the layer's weight matrix, which the step's two halves read from one
+    /// place (the weight gradient's operands are both the half's own).
+    weights_first: bool,
 }
 
 /// The behaviour step's products at batch `b`: forward, weight gradient, input gradient.
 fn gemm_shapes(b: usize) -> [GemmShape; 4] {
-    let shape = |name, (m, k, n), transposed| GemmShape {
+    let shape = |name, (m, k, n), transposed, weights_first| GemmShape {
         name,
         m,
         k,
         n,
         transposed,
+        weights_first,
     };
     [
-        shape("fwd 256->1024", (1024, 256, b), (false, false)),
-        shape("fwd 1024->256", (256, 1024, b), (false, false)),
-        shape("dW 1024x256", (1024, b, 256), (false, true)),
-        shape("dx 1024->256", (256, 1024, b), (true, false)),
+        shape("fwd 256->1024", (1024, 256, b), (false, false), true),
+        shape("fwd 1024->256", (256, 1024, b), (false, false), true),
+        shape("dW 1024x256", (1024, b, 256), (false, true), false),
+        shape("dx 1024->256", (256, 1024, b), (true, false), true),
     ]
 }
 
@@ -161,17 +166,40 @@ impl GemmCase {
 
     /// `c = a · b` on `kernel`'s path.
     fn run(&mut self, kernel: Kernel) {
-        let GemmShape {
-            m,
-            k,
-            n,
-            transposed,
-            ..
-        } = self.shape;
-        let a = Operand::seen_as(&self.a, (m, k), transposed.0);
-        let b = Operand::seen_as(&self.b, (k, n), transposed.1);
-        gemm::gemm_with(kernel, 1.0, a, b, 0.0, &mut self.c, m);
+        product(kernel, &self.shape, &self.a, &self.b, &mut self.c);
     }
+
+    /// This half and `other` side by side, each on its own thread, both reading this case's
+    /// op(a) where it is the layer's weights, as the step's halves do.
+    fn run_beside(&mut self, other: &mut GemmCase, kernel: Kernel) {
+        let GemmCase { shape, a, b, c } = self;
+        let GemmCase {
+            shape: other_shape,
+            a: other_a,
+            b: other_b,
+            c: other_c,
+        } = other;
+        let (a, other_a): (&[f32], &[f32]) = (a, other_a);
+        let other_a = if shape.weights_first { a } else { other_a };
+        rayon::join(
+            || gemm::on_this_thread(|| product(kernel, shape, a, b, c)),
+            || gemm::on_this_thread(|| product(kernel, other_shape, other_a, other_b, other_c)),
+        );
+    }
+}
+
+/// `c = a · b` for `shape` on `kernel`'s path.
+fn product(kernel: Kernel, shape: &GemmShape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    let GemmShape {
+        m,
+        k,
+        n,
+        transposed,
+        ..
+    } = *shape;
+    let a = Operand::seen_as(a, (m, k), transposed.0);
+    let b = Operand::seen_as(b, (k, n), transposed.1);
+    gemm::gemm_with(kernel, 1.0, a, b, 0.0, c, m);
 }
 
 fn main() -> Result<()> {
@@ -259,10 +287,7 @@ fn main() -> Result<()> {
                         for (&(kernel, _, halved), rs) in variants.iter().zip(&mut rates) {
                             let t0 = Instant::now();
                             if halved {
-                                rayon::join(
-                                    || gemm::on_this_thread(|| first.run(kernel)),
-                                    || gemm::on_this_thread(|| second.run(kernel)),
-                                );
+                                first.run_beside(&mut second, kernel);
                             } else {
                                 product.run(kernel);
                             }

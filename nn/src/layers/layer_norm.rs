@@ -113,6 +113,22 @@ impl LayerNorm {
     /// Accumulates dγ, dβ and returns dx; blocks of samples split over the rayon pool for
     /// large batches, their partial dγ, dβ added in block order.
     pub fn backward(&mut self, cache: &LayerNormCache, dy: &Mat) -> Mat {
+        // moved out for the call and back (an empty matrix allocates nothing)
+        let mut dgamma = std::mem::replace(&mut self.weight.grad, Mat::zeros(0, 0));
+        let mut dbeta = std::mem::replace(&mut self.bias.grad, Mat::zeros(0, 0));
+        let dx = self.backward_into(cache, dy, (&mut dgamma, &mut dbeta));
+        (self.weight.grad, self.bias.grad) = (dgamma, dbeta);
+        dx
+    }
+
+    /// [`LayerNorm::backward`] with dγ and dβ accumulated into buffers kept apart from the
+    /// layer (a part of a batch run beside another on the same weights).
+    pub fn backward_into(
+        &self,
+        cache: &LayerNormCache,
+        dy: &Mat,
+        (dgamma, dbeta): (&mut Mat, &mut Mat),
+    ) -> Mat {
         let (rows, cols) = dy.shape();
         let n = rows as f32;
         let mut dx = Mat::zeros(rows, cols);
@@ -148,10 +164,7 @@ impl LayerNorm {
                 (dgamma, dbeta)
             })
             .collect();
-        let (dgamma, dbeta) = (
-            self.weight.grad.as_mut_slice(),
-            self.bias.grad.as_mut_slice(),
-        );
+        let (dgamma, dbeta) = (dgamma.as_mut_slice(), dbeta.as_mut_slice());
         for (pg, pb) in partials {
             dgamma.iter_mut().zip(&pg).for_each(|(a, v)| *a += v);
             dbeta.iter_mut().zip(&pb).for_each(|(a, v)| *a += v);

@@ -114,8 +114,14 @@ impl Linear {
 
     /// Accumulates `dW += dy xᵀ` and `db += Σ dy` for the input `x` of the forward pass.
     pub fn backward_params(&mut self, x: &Mat, dy: &Mat) {
-        gemm(1.0, dy, Op::N, x, Op::T, 1.0, &mut self.w.grad);
-        add_row_sums(&mut self.b.grad, dy);
+        Self::accumulate_grads(x, dy, (&mut self.w.grad, &mut self.b.grad));
+    }
+
+    /// [`Linear::backward_params`] into gradient buffers kept apart from the layer (the
+    /// parameter gradients do not read the weights).
+    pub fn accumulate_grads(x: &Mat, dy: &Mat, (dw, db): (&mut Mat, &mut Mat)) {
+        gemm(1.0, dy, Op::N, x, Op::T, 1.0, dw);
+        add_row_sums(db, dy);
     }
 
     /// `dx = Wᵀ dy` (no parameter gradient; also what a frozen layer needs).

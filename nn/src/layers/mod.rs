@@ -46,26 +46,103 @@ impl Param {
     }
 }
 
-/// `into[i].grad += from[i].grad` for two networks' parameter lists in the same order (a
-/// second half of a batch's gradients, added to the first's); one task per tensor.
-pub fn add_grads(into: Vec<&mut Param>, from: Vec<&Param>) {
-    assert_eq!(into.len(), from.len(), "add_grads: parameter lists differ");
-    into.into_par_iter()
-        .zip(from)
-        .for_each(|(p, q)| p.grad += &q.grad);
+/// A network whose parameters a [`Grads`] stands in for, in one fixed order.
+pub trait Params {
+    /// Every trainable parameter.
+    fn params(&self) -> Vec<&Param>;
+    /// Every trainable parameter, in the order of [`Params::params`].
+    fn params_mut(&mut self) -> Vec<&mut Param>;
 }
 
-/// `into[i]` takes `from[i]`'s value and a zero gradient, in its own buffers: a network kept
-/// for a second half of a batch made again the copy of `from` it has to be at every step,
-/// without allocating it anew.
-pub fn copy_for_gradients(into: Vec<&mut Param>, from: Vec<&Param>) {
-    assert_eq!(
-        into.len(),
-        from.len(),
-        "copy_for_gradients: parameter lists differ"
-    );
-    into.into_par_iter().zip(from).for_each(|(p, q)| {
-        p.value.copy_from(&q.value);
-        p.grad.fill(0.0);
-    });
+/// Two parts of a batch side by side on one network's weights: `run(net, own, spare)`, where
+/// the first part accumulates into `own` (the network's own gradients, moved out for the call)
+/// and the second into `spare` (made on first use and kept by the caller, zeroed here), which
+/// is added to the network's gradients after. `run` starts the two parts (`rayon::join`).
+pub fn in_two_parts<N: Params, R>(
+    net: &mut N,
+    spare: &mut Option<Grads>,
+    run: impl FnOnce(&N, &mut Grads, &mut Grads) -> R,
+) -> R {
+    let spare = spare.get_or_insert_with(|| Grads::zeros_like(&net.params()));
+    spare.zero();
+    let mut own = Grads::take(net.params_mut());
+    let out = run(net, &mut own, spare);
+    own.restore(net.params_mut());
+    spare.add_to(net.params_mut());
+    out
+}
+
+/// Gradient buffers shaped like a network's parameters, in its [`Params`] order, kept apart
+/// from the network: a part of a batch accumulates into them on another thread while reading
+/// the network's own weights (so the weights are neither copied nor read from a second place),
+/// and [`Grads::add_to`] adds them to the network's gradients after ([`in_two_parts`]).
+#[derive(Debug, Clone, Default)]
+pub struct Grads(Vec<Mat>);
+
+impl Grads {
+    /// Zero buffers shaped like `params`.
+    pub fn zeros_like(params: &[&Param]) -> Self {
+        Grads(
+            params
+                .iter()
+                .map(|p| Mat::zeros(p.value.nrows(), p.value.ncols()))
+                .collect(),
+        )
+    }
+
+    /// The gradients of `params`, moved out (each left an empty matrix, which allocates
+    /// nothing) until [`Grads::restore`] puts them back.
+    pub fn take(params: Vec<&mut Param>) -> Self {
+        Grads(
+            params
+                .into_iter()
+                .map(|p| std::mem::replace(&mut p.grad, Mat::zeros(0, 0)))
+                .collect(),
+        )
+    }
+
+    /// Puts gradients moved out by [`Grads::take`] back into the same `params`.
+    ///
+    /// # Panics
+    /// If `params` are not the ones taken from (a programming error).
+    pub fn restore(self, params: Vec<&mut Param>) {
+        assert_eq!(
+            self.0.len(),
+            params.len(),
+            "Grads::restore: other parameters"
+        );
+        for (p, g) in params.into_iter().zip(self.0) {
+            p.grad = g;
+        }
+    }
+
+    /// Sets every buffer to zero, one task per tensor.
+    pub fn zero(&mut self) {
+        self.0.par_iter_mut().for_each(|g| g.fill(0.0));
+    }
+
+    /// `params[i].grad += self[i]`, one task per tensor.
+    ///
+    /// # Panics
+    /// If `params` are not shaped like these buffers (a programming error).
+    pub fn add_to(&self, params: Vec<&mut Param>) {
+        assert_eq!(
+            self.0.len(),
+            params.len(),
+            "Grads::add_to: other parameters"
+        );
+        params
+            .into_par_iter()
+            .zip(&self.0)
+            .for_each(|(p, g)| p.grad += g);
+    }
+
+    /// The buffers of the parameters at `first` and `first + 1` (a layer's two tensors).
+    ///
+    /// # Panics
+    /// If `first + 1` is past the last buffer (a programming error).
+    pub fn pair(&mut self, first: usize) -> (&mut Mat, &mut Mat) {
+        let (a, b) = self.0[first..first + 2].split_at_mut(1);
+        (&mut a[0], &mut b[0])
+    }
 }

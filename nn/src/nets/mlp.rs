@@ -8,7 +8,7 @@ use srpo_infer::weights::MlpWeights;
 use srpo_model_format::{Activation, PolicyWeights, Tensor};
 
 use super::LoadError;
-use crate::layers::{Linear, Param, activation_backward};
+use crate::layers::{Grads, Linear, Param, Params, activation_backward};
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -90,10 +90,28 @@ impl Mlp {
     /// Accumulates parameter gradients for d loss / d output = `dy`; returns d loss / d input
     /// when `need_dx`.
     pub fn backward(&mut self, tape: &MlpTape, dy: &Mat, need_dx: bool) -> Option<Mat> {
+        let mut grads = Grads::take(self.params_mut());
+        let dx = self.backward_into(tape, dy, need_dx, &mut grads);
+        grads.restore(self.params_mut());
+        dx
+    }
+
+    /// [`Mlp::backward`] into gradient buffers shaped like [`Mlp::params`] and kept apart from
+    /// the network (a part of a batch run beside another on the same weights).
+    ///
+    /// # Panics
+    /// If `grads` is not shaped like this network's parameters (a programming error).
+    pub fn backward_into(
+        &self,
+        tape: &MlpTape,
+        dy: &Mat,
+        need_dx: bool,
+        grads: &mut Grads,
+    ) -> Option<Mat> {
         let mut g = dy.clone();
         for i in (0..self.layers.len()).rev() {
             let dz = activation_backward(self.act(i), &tape.pre[i], g);
-            self.layers[i].backward_params(&tape.inputs[i], &dz);
+            Linear::accumulate_grads(&tape.inputs[i], &dz, grads.pair(2 * i));
             if i == 0 && !need_dx {
                 return None;
             }
@@ -111,19 +129,6 @@ impl Mlp {
             g = self.layers[i].backward_input(&dz);
         }
         g
-    }
-
-    /// A copy with zero gradients: a second half of a batch accumulates into it on another
-    /// thread, then [`Mlp::absorb_grads`] adds them to this network's.
-    pub fn gradient_copy(&self) -> Mlp {
-        let mut copy = self.clone();
-        copy.params_mut().into_iter().for_each(|p| p.grad.fill(0.0));
-        copy
-    }
-
-    /// Adds `other`'s gradients (a [`Mlp::gradient_copy`] of this network) to this one's.
-    pub fn absorb_grads(&mut self, other: &Mlp) {
-        crate::layers::add_grads(self.params_mut(), other.params());
     }
 
     /// Every parameter, layer by layer, weight before bias.
@@ -198,5 +203,15 @@ impl Mlp {
             activation: p.activation(),
             output_activation: p.output_activation(),
         }
+    }
+}
+
+impl Params for Mlp {
+    fn params(&self) -> Vec<&Param> {
+        Mlp::params(self)
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut Param> {
+        Mlp::params_mut(self)
     }
 }

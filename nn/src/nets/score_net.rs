@@ -13,8 +13,8 @@ use srpo_infer::weights::{BlockWeights, ScoreNetWeights};
 
 use super::LoadError;
 use crate::layers::{
-    Dropout, GaussianFourier, LayerNorm, LayerNormCache, Linear, Param, activation_backward,
-    activation_forward, activation_in_place, add_grads, copy_for_gradients,
+    Dropout, GaussianFourier, Grads, LayerNorm, LayerNormCache, Linear, Param, Params,
+    activation_backward, activation_forward, activation_in_place,
 };
 use crate::rng::Rng;
 use crate::tensor::{BLOCK_COLS, Mat, vstack};
@@ -237,44 +237,48 @@ impl ScoreNet {
 
     /// Accumulates every parameter gradient for d loss / d ε̂ = `dy`.
     pub fn backward(&mut self, tape: &ScoreNetTape, dy: &Mat) {
-        self.out_fc.backward_params(&tape.o, dy);
+        let mut grads = Grads::take(self.params_mut());
+        self.backward_into(tape, dy, &mut grads);
+        grads.restore(self.params_mut());
+    }
+
+    /// [`ScoreNet::backward`] into gradient buffers shaped like [`ScoreNet::params`] and kept
+    /// apart from the network: a second part of a batch, run on another thread on the same
+    /// weights.
+    ///
+    /// # Panics
+    /// If `grads` is not shaped like this network's parameters (a programming error).
+    pub fn backward_into(&self, tape: &ScoreNetTape, dy: &Mat, grads: &mut Grads) {
+        // where each layer's two tensors sit in `params()`' order
+        let block = |i: usize| 6 + 6 * i;
+        let out = block(self.blocks.len());
+        Linear::accumulate_grads(&tape.o, dy, grads.pair(out));
         let do_ = self.out_fc.backward_input(dy);
         let mut dh = activation_backward(MISH, &tape.h, do_);
         // each block is h + f(h): the identity path passes dh through, f adds its own term
-        for (b, bt) in self.blocks.iter_mut().zip(&tape.blocks).rev() {
-            b.fc2.backward_params(&bt.g, &dh);
+        for (i, (b, bt)) in self.blocks.iter().zip(&tape.blocks).enumerate().rev() {
+            Linear::accumulate_grads(&bt.g, &dh, grads.pair(block(i) + 4));
             let dg = b.fc2.backward_input(&dh);
             let df1 = activation_backward(MISH, &bt.f1, dg);
-            b.fc1.backward_params(&bt.ln_out, &df1);
+            Linear::accumulate_grads(&bt.ln_out, &df1, grads.pair(block(i) + 2));
             let dln = b.fc1.backward_input(&df1);
-            let dd = b.layer_norm.backward(&bt.ln, &dln);
+            let dd = b
+                .layer_norm
+                .backward_into(&bt.ln, &dln, grads.pair(block(i)));
             let dd = match &bt.mask {
                 Some(m) => Dropout::backward(m, dd),
                 None => dd,
             };
             dh += dd;
         }
-        self.fc.backward_params(&tape.input, &dh);
+        Linear::accumulate_grads(&tape.input, &dh, grads.pair(4));
         let dinput = self.fc.backward_input(&dh);
         let skip = self.act_dim + self.obs_dim;
         let dtemb = dinput.rows(skip, self.spec.cond).into_owned();
-        self.cond2.backward_params(&tape.m1, &dtemb);
+        Linear::accumulate_grads(&tape.m1, &dtemb, grads.pair(2));
         let dm1 = self.cond2.backward_input(&dtemb);
         let dc1 = activation_backward(MISH, &tape.c1, dm1);
-        self.cond0.backward_params(&tape.emb, &dc1);
-    }
-
-    /// Makes this network (of `net`'s widths) a gradient copy of `net`: its values, zero
-    /// gradients, in this network's buffers. A second half of a batch accumulates into it on
-    /// another thread, then [`ScoreNet::absorb_grads`] adds them to `net`'s.
-    pub fn copy_for_gradients(&mut self, net: &ScoreNet) {
-        copy_for_gradients(self.params_mut(), net.params());
-    }
-
-    /// Adds `other`'s gradients (a [`ScoreNet::copy_for_gradients`] of this network) to this
-    /// one's.
-    pub fn absorb_grads(&mut self, other: &ScoreNet) {
-        add_grads(self.params_mut(), other.params());
+        Linear::accumulate_grads(&tape.emb, &dc1, grads.pair(0));
     }
 
     /// Every trainable parameter (the Fourier frequencies and the unused `residual` layers
@@ -384,5 +388,15 @@ impl ScoreNet {
     /// The tensors under upstream names (without the `diffusion_behavior.` prefix).
     pub fn to_tensors(&self) -> BTreeMap<String, Tensor> {
         self.to_weights().to_tensors()
+    }
+}
+
+impl Params for ScoreNet {
+    fn params(&self) -> Vec<&Param> {
+        ScoreNet::params(self)
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut Param> {
+        ScoreNet::params_mut(self)
     }
 }

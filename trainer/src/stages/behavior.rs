@@ -6,6 +6,7 @@
 //! publishes (`srpo-train --behavior-ema`); upstream publishes the last iterate.
 
 use srpo_model_format::BehaviorSpec;
+use srpo_nn::layers::{Grads, in_two_parts};
 use srpo_nn::nets::{Masks, ScoreNet};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
@@ -35,14 +36,15 @@ pub fn loss(net: &ScoreNet, s: &Mat, a: &Mat, t: &[f32], z: &Mat) -> f32 {
 
 /// The training loss for fixed `t` and `z`, dropout masks from `rng`; accumulates `net`'s
 /// gradients. A batch of two blocks or more runs as two halves side by side, each with its
-/// products on its own thread (the second half on `second`, made here a gradient copy of
-/// `net` in the buffers kept from the last step, its gradients added to `net`'s after):
-/// splitting each product instead leaves the second thread idle through every pass too small
-/// to split. The masks, and so the result up to the order of the gradients' sums, are the
-/// whole batch's.
+/// products on its own thread, both reading `net`'s weights ([`in_two_parts`]: the second
+/// half's gradients go to `second`, kept between steps, and are added to `net`'s after).
+/// Splitting each product instead leaves the second thread idle through every pass too small
+/// to split; and a copy of the weights for the second half would have both threads pack the
+/// same values from two places. The masks, and so the result up to the order of the
+/// gradients' sums, are the whole batch's.
 pub fn train_loss(
     net: &mut ScoreNet,
-    second: &mut Option<ScoreNet>,
+    second: &mut Option<Grads>,
     batch: (&Mat, &Mat),
     t: &[f32],
     z: &Mat,
@@ -53,35 +55,38 @@ pub fn train_loss(
     let seeds = net.draw_masks(rng);
     let n = s.ncols();
     let scale = 2.0 / n as f32;
-    // Σ‖ε̂ − z‖² over the samples from `first` on, and their share of the mean's gradient
-    let part = |net: &mut ScoreNet, (x_t, t, s, z): (&Mat, &[f32], &Mat, &Mat), first| {
-        let masks = Masks {
-            seeds: &seeds,
-            first_sample: first,
+    // Σ‖ε̂ − z‖² over the samples from `first` on; their share of the mean's gradient into `grads`
+    let part =
+        |net: &ScoreNet, grads: &mut Grads, (x_t, t, s, z): (&Mat, &[f32], &Mat, &Mat), first| {
+            let masks = Masks {
+                seeds: &seeds,
+                first_sample: first,
+            };
+            let tape = net.forward_tape_masked(x_t, t, s, Some(masks));
+            let diff = &tape.output - z;
+            let sum = squared_sum(&diff);
+            net.backward_into(&tape, &(diff * scale), grads);
+            sum
         };
-        let tape = net.forward_tape_masked(x_t, t, s, Some(masks));
-        let diff = &tape.output - z;
-        let sum = squared_sum(&diff);
-        net.backward(&tape, &(diff * scale));
-        sum
-    };
     let cut = half_cut(n);
     let sum = if cut == n {
-        part(net, (&x_t, t, s, z), 0)
+        let mut own = Grads::take(net.params_mut());
+        let sum = part(net, &mut own, (&x_t, t, s, z), 0);
+        own.restore(net.params_mut());
+        sum
     } else {
-        let second = second.get_or_insert_with(|| net.clone());
-        second.copy_for_gradients(net);
         let ((x_a, x_b), (s_a, s_b), (z_a, z_b)) = (
             split_cols(&x_t, cut),
             split_cols(s, cut),
             split_cols(z, cut),
         );
         let (t_a, t_b) = t.split_at(cut);
-        let (first, rest) = rayon::join(
-            || on_this_thread(|| part(net, (&x_a, t_a, &s_a, &z_a), 0)),
-            || on_this_thread(|| part(second, (&x_b, t_b, &s_b, &z_b), cut)),
-        );
-        net.absorb_grads(second);
+        let (first, rest) = in_two_parts(net, second, |net, own, spare| {
+            rayon::join(
+                || on_this_thread(|| part(net, own, (&x_a, t_a, &s_a, &z_a), 0)),
+                || on_this_thread(|| part(net, spare, (&x_b, t_b, &s_b, &z_b), cut)),
+            )
+        });
         first + rest
     };
     (sum / n as f64) as f32
@@ -128,10 +133,10 @@ pub struct BehaviorStage {
     pub lr: f32,
     /// The weights' moving average, if the stage publishes one.
     pub ema: Option<Ema>,
-    /// The network the second half of every batch runs on ([`train_loss`]; made at the first
-    /// batch large enough to cut), kept between steps so that its buffers are not allocated
-    /// anew each time.
-    second: Option<ScoreNet>,
+    /// The gradients of the second half of every batch ([`train_loss`]; made at the first
+    /// batch large enough to cut), kept between steps so that they are not allocated anew
+    /// each time.
+    second: Option<Grads>,
 }
 
 impl BehaviorStage {
@@ -200,7 +205,7 @@ mod tests {
 
     /// [`train_loss`] on two halves against the whole batch in one pass: the same loss and
     /// gradients to f32 rounding (so the same dropout masks), also at a second step after the
-    /// weights moved (the kept second network is refreshed), and the same bits on 1 and 3
+    /// weights moved (the kept second half's gradients start from zero again), and the same bits on 1 and 3
     /// threads.
     #[test]
     fn halves_train_like_the_whole_batch() {

@@ -3,6 +3,7 @@
 //! the Polyak target.
 
 use srpo_model_format::CriticSpec;
+use srpo_nn::layers::{Grads, in_two_parts};
 use srpo_nn::nets::{IqlCritic, Mlp};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
@@ -52,12 +53,16 @@ pub fn v_loss(critic: &mut IqlCritic, s: &Mat, a: &Mat, tau: f32) -> f32 {
 
 /// Expectile regression of `v(s)` on `target`; accumulates `v`'s gradients, returns the loss.
 fn expectile_grad(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32) -> f32 {
-    (expectile_sum(v, s, target, tau, s.ncols()) / s.ncols() as f64) as f32
+    let mut grads = Grads::take(v.params_mut());
+    let sum = expectile_sum(v, &mut grads, s, target, tau, s.ncols());
+    grads.restore(v.params_mut());
+    (sum / s.ncols() as f64) as f32
 }
 
 /// The part of a batch of `batch` samples that `s` holds: accumulates its share of the mean
-/// expectile loss's gradient into `v`, returns the loss summed over `s` (not averaged).
-fn expectile_sum(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32, batch: usize) -> f64 {
+/// expectile loss's gradient into `grads` (shaped like `v`'s), returns the loss summed over
+/// `s` (not averaged).
+fn expectile_sum(v: &Mlp, grads: &mut Grads, s: &Mat, target: &Mat, tau: f32, batch: usize) -> f64 {
     let tape = v.forward_tape(s.clone());
     let b = batch as f32;
     let mut loss = 0.0f64;
@@ -68,7 +73,7 @@ fn expectile_sum(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32, batch: usize) -> 
         // d/dV of w u² is −2 w u
         -2.0 * w * u / b
     });
-    v.backward(&tape, &grad, false);
+    v.backward_into(&tape, &grad, false, grads);
     loss
 }
 
@@ -118,26 +123,25 @@ fn accumulate_grads(critic: &mut IqlCritic, batch: &Batch, c: IqlConfig) -> IqlL
     let q_bar = q1_bar.zip_map(&q2_bar, f32::min);
     let v_next = hcat(&v_next_a, &v_next_b);
     let y = q_targets(&batch.r, &batch.d, &v_next, c.discount);
-    // each thread: one Q and V's gradient on half of the batch (the second half into a
-    // copy of V, added after)
+    // each thread: one Q and V's gradient on half of the batch (both halves on V's weights)
     let (s_a, s_b) = split_cols(&batch.s, cut);
     let (bar_a, bar_b) = split_cols(&q_bar, cut);
-    let mut v_b = v.gradient_copy();
-    let ((l1, sum_a), (l2, sum_b)) = rayon::join(
-        || {
-            rayon::join(
-                || mse_grad(&mut q.q1, &input, &y),
-                || expectile_sum(v, &s_a, &bar_a, c.tau, n),
-            )
-        },
-        || {
-            rayon::join(
-                || mse_grad(&mut q.q2, &input, &y),
-                || expectile_sum(&mut v_b, &s_b, &bar_b, c.tau, n),
-            )
-        },
-    );
-    v.absorb_grads(&v_b);
+    let ((l1, sum_a), (l2, sum_b)) = in_two_parts(v, &mut None, |v, own, spare| {
+        rayon::join(
+            || {
+                rayon::join(
+                    || mse_grad(&mut q.q1, &input, &y),
+                    || expectile_sum(v, own, &s_a, &bar_a, c.tau, n),
+                )
+            },
+            || {
+                rayon::join(
+                    || mse_grad(&mut q.q2, &input, &y),
+                    || expectile_sum(v, spare, &s_b, &bar_b, c.tau, n),
+                )
+            },
+        )
+    });
     let v_loss = ((sum_a + sum_b) / n as f64) as f32;
     IqlLosses {
         v_loss,

@@ -8,6 +8,7 @@
 //!
 //! The same stage trains the baselines of [`super::baselines`] instead (`--objective`).
 
+use srpo_nn::layers::in_two_parts;
 use srpo_nn::nets::{IqlCritic, Mlp, NoisePredictor, ScoreNet};
 use srpo_nn::optim::{Adam, Cosine};
 use srpo_nn::rng::Rng;
@@ -314,21 +315,21 @@ pub fn srpo_grad(
     cfg: &SrpoConfig,
 ) -> SrpoGrad {
     // the policy's own passes, before and after the two frozen networks run side by side,
-    // would leave one thread idle: they run on two halves of the batch at once (the second
-    // half's gradient into a copy, added after)
+    // would leave one thread idle: they run on two halves of the batch at once (both on the
+    // policy's weights, the second half's gradient added after)
     let cut = half_cut(s.ncols());
     let (s_a, s_b) = split_cols(s, cut);
-    let mut second = policy.gradient_copy();
-    let (tape_a, tape_b) = rayon::join(|| policy.forward_tape(s_a), || second.forward_tape(s_b));
+    let (tape_a, tape_b) = rayon::join(|| policy.forward_tape(s_a), || policy.forward_tape(s_b));
     let w = weights(cfg.weighting, t);
     let a = hcat(&tape_a.output, &tape_b.output);
     let out = action_grad(&a, s, t, z, &w, behavior, critic, cfg);
     let (dy_a, dy_b) = split_cols(&(&out.action_grad / s.ncols() as f32), cut);
-    rayon::join(
-        || policy.backward(&tape_a, &dy_a, false),
-        || second.backward(&tape_b, &dy_b, false),
-    );
-    policy.absorb_grads(&second);
+    in_two_parts(policy, &mut None, |policy, own, spare| {
+        rayon::join(
+            || policy.backward_into(&tape_a, &dy_a, false, own),
+            || policy.backward_into(&tape_b, &dy_b, false, spare),
+        )
+    });
     out
 }
 
