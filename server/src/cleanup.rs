@@ -116,12 +116,12 @@ impl Watched {
     }
 }
 
-/// Cleans up once on the caller's thread (a killed predecessor still holds its port slots:
-/// call this before opening services), then starts the thread: a cleanup every `every` until
-/// `stop` is set and the thread unparked (it sleeps parked, so an idle server is not woken
-/// more often than it cleans). `services` is empty until the caller has opened them; from then
-/// on each cleanup puts back their lost port tags first. `None` (logged) if the thread cannot
-/// be started; the server then serves without reclaiming dead clients' slots.
+/// Cleans up once on the caller's thread (call this once the services are open and in
+/// `services`, so that this first cleanup already puts back the port tags a cleaner killed
+/// mid-way took), then starts the thread: a cleanup every `every` until `stop` is set and the
+/// thread unparked (it sleeps parked, so an idle server is not woken more often than it
+/// cleans). `None` (logged) if the thread cannot be started; the server then serves without
+/// reclaiming dead clients' slots.
 pub fn start(
     config: iceoryx2::config::Config,
     every: Duration,
@@ -136,6 +136,14 @@ pub fn start(
             tracing::error!(error = %e, "could not start the dead-client cleanup; dead clients keep their slots");
         })
         .ok()
+}
+
+/// One cleanup on the caller's thread with no services to put port tags back for: for a
+/// server whose services cannot open while dead nodes hold their slots (a predecessor killed
+/// before its first cleanup, again and again). A dead node whose port tags a killed cleaner
+/// took loses those ports' slots here; opening first is what avoids that.
+pub fn clean_before_opening(config: &iceoryx2::config::Config) {
+    clean(config, &Services::default(), &Seen::default());
 }
 
 /// The thread's loop; `known` is what the last cleanup saw.

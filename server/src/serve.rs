@@ -481,114 +481,37 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         .config(&iox)
         .create::<ipc::Service>()
         .map_err(ipc("creating the node"))?;
-    // before opening our services: a killed predecessor's slots come back first
+    // the services open before the first cleanup, so that it can put back the port tags a
+    // cleaner killed mid-way took (docs/RELIABILITY.md); if dead nodes hold slots the services
+    // need (a server killed again and again), those are removed first and the opening retried
+    let ports = match Ports::open(&node, config, (obs_dim, act_dim), &counters) {
+        Ok(ports) => ports,
+        Err(e) => {
+            tracing::info!(error = %e, "could not open the services; removing dead nodes and trying again");
+            crate::cleanup::clean_before_opening(node.config());
+            Ports::open(&node, config, (obs_dim, act_dim), &counters)?
+        }
+    };
     let services = crate::cleanup::Services::default();
+    ports.watched.publish(&services);
     let cleaner = crate::cleanup::start(
         node.config().clone(),
         config.cleanup_interval,
-        services.clone(),
+        services,
         stop.clone(),
     );
-    let mut watched = crate::cleanup::Watched::default();
-    let names = ServiceNames::new(&config.service);
-    let name = |s: &str| -> Result<ServiceName, ServeError> {
-        s.try_into()
-            .map_err(|e| ServeError::Config(format!("service name {s:?}: {e:?}")))
-    };
-    let attrs = policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
-    let policy_service = watched.add(
-        node.service_builder(&name(&names.policy)?)
-        .request_response::<[f32], PolicyResponse>()
-        .request_user_header::<RequestHeader>()
-        .max_clients(config.max_clients)
-        .max_servers(2)
-        .max_nodes(config.max_clients + 8)
-        .max_active_requests_per_client(2)
-        .max_loaned_requests(2)
-        .max_response_buffer_size(2)
-        .enable_fire_and_forget_requests(false)
-        .open_or_create_with_attributes(&attrs)
-        .map_err(|e| {
-            ServeError::Ipc(format!(
-                "opening service {:?} (a service of that name with other dims or another protocol may still be held by clients): {e:?}",
-                names.policy
-            ))
-        })?,
-    );
-    let batch_service = watched.add(
-        node.service_builder(&name(&names.batch)?)
-            .request_response::<[f32], [f32]>()
-            .request_user_header::<BatchHeader>()
-            .response_user_header::<BatchResponseHeader>()
-            .max_clients(config.max_clients)
-            .max_servers(2)
-            .max_nodes(config.max_clients + 8)
-            .max_active_requests_per_client(2)
-            .max_loaned_requests(2)
-            .max_response_buffer_size(2)
-            .enable_fire_and_forget_requests(false)
-            .open_or_create_with_attributes(&attrs)
-            .map_err(ipc("opening the batch service"))?,
-    );
-    let batch_server = batch_service
-        .server_builder()
-        .initial_max_slice_len(MAX_BATCH * act_dim)
-        .create()
-        .map_err(ipc("creating the batch server port"))?;
-    let stream = match &config.stream {
-        Some(sc) => {
-            let s = crate::stream::Stream::open(
-                &node,
-                sc,
-                obs_dim,
-                act_dim,
-                counters.clone(),
-                &mut watched,
-            )?;
-            tracing::info!(obs_topic = %sc.obs_topic, action_topic = %sc.action_topic, history = sc.history, "streaming");
-            Some(s)
-        }
-        None => None,
-    };
-    let status_server: StatusServer = side_server(
-        &node,
-        &name(&names.status)?,
-        config.max_clients,
-        "status",
-        &mut watched,
-    )?;
-    let control_server: ControlServer = side_server(
-        &node,
-        &name(&names.control)?,
-        config.max_clients,
-        "control",
-        &mut watched,
-    )?;
-    let peers = config.max_clients + 8;
-    let wake_server_service = watched.add(event_service(
-        &node,
-        &name(&names.wake_server)?,
-        (peers, 4, peers),
-        "the wake-server event",
-    )?);
-    let wake_clients_service = watched.add(event_service(
-        &node,
-        &name(&names.wake_clients)?,
-        (4, peers, peers),
-        "the wake-clients event",
-    )?);
-    // every service open: from now on each cleanup puts back the port tags a killed cleaner
-    // took
-    watched.publish(&services);
-    let wake_clients = wake_clients_service
-        .notifier_builder()
-        .create()
-        .map_err(ipc("creating the wake-clients notifier"))?;
-    // the policy port last: a client that sees a server may rely on every side service
-    let server = policy_service
-        .server_builder()
-        .create()
-        .map_err(ipc("creating the policy server port"))?;
+    let Ports {
+        policy_service,
+        server,
+        batch_server,
+        stream,
+        status_server,
+        control_server,
+        wake_server_service,
+        wake_clients_service,
+        wake_clients,
+        ..
+    } = ports;
     let watcher = config
         .reload_poll
         .map(|poll| crate::reload::spawn(registry.clone(), poll, stop.clone()));
@@ -650,6 +573,142 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         "stopped"
     );
     Ok(())
+}
+
+/// Every service and port the server opens, in the order clients rely on (the policy server
+/// port last), and the services collected for the cleanup thread to watch.
+struct Ports {
+    policy_service: Arc<PolicyService>,
+    server: PolicyServer,
+    batch_server: BatchServer,
+    stream: Option<crate::stream::Stream>,
+    status_server: StatusServer,
+    control_server: ControlServer,
+    wake_server_service: Arc<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>>,
+    wake_clients_service: Arc<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>>,
+    wake_clients: Notifier<ipc::Service>,
+    watched: crate::cleanup::Watched,
+}
+
+impl Ports {
+    /// Opens (or creates) every service of `config.service` for a model of `dims` and
+    /// creates the server's ports on them.
+    fn open(
+        node: &Node<ipc::Service>,
+        config: &Config,
+        (obs_dim, act_dim): (usize, usize),
+        counters: &Arc<Counters>,
+    ) -> Result<Self, ServeError> {
+        let mut watched = crate::cleanup::Watched::default();
+        let names = ServiceNames::new(&config.service);
+        let name = |s: &str| -> Result<ServiceName, ServeError> {
+            s.try_into()
+                .map_err(|e| ServeError::Config(format!("service name {s:?}: {e:?}")))
+        };
+        let attrs = policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
+        let policy_service = watched.add(
+            node.service_builder(&name(&names.policy)?)
+            .request_response::<[f32], PolicyResponse>()
+            .request_user_header::<RequestHeader>()
+            .max_clients(config.max_clients)
+            .max_servers(2)
+            .max_nodes(config.max_clients + 8)
+            .max_active_requests_per_client(2)
+            .max_loaned_requests(2)
+            .max_response_buffer_size(2)
+            .enable_fire_and_forget_requests(false)
+            .open_or_create_with_attributes(&attrs)
+            .map_err(|e| {
+                ServeError::Ipc(format!(
+                    "opening service {:?} (a service of that name with other dims or another protocol may still be held by clients): {e:?}",
+                    names.policy
+                ))
+            })?,
+        );
+        let batch_service = watched.add(
+            node.service_builder(&name(&names.batch)?)
+                .request_response::<[f32], [f32]>()
+                .request_user_header::<BatchHeader>()
+                .response_user_header::<BatchResponseHeader>()
+                .max_clients(config.max_clients)
+                .max_servers(2)
+                .max_nodes(config.max_clients + 8)
+                .max_active_requests_per_client(2)
+                .max_loaned_requests(2)
+                .max_response_buffer_size(2)
+                .enable_fire_and_forget_requests(false)
+                .open_or_create_with_attributes(&attrs)
+                .map_err(ipc("opening the batch service"))?,
+        );
+        let batch_server = batch_service
+            .server_builder()
+            .initial_max_slice_len(MAX_BATCH * act_dim)
+            .create()
+            .map_err(ipc("creating the batch server port"))?;
+        let stream = match &config.stream {
+            Some(sc) => {
+                let s = crate::stream::Stream::open(
+                    node,
+                    sc,
+                    obs_dim,
+                    act_dim,
+                    counters.clone(),
+                    &mut watched,
+                )?;
+                tracing::info!(obs_topic = %sc.obs_topic, action_topic = %sc.action_topic, history = sc.history, "streaming");
+                Some(s)
+            }
+            None => None,
+        };
+        let status_server: StatusServer = side_server(
+            node,
+            &name(&names.status)?,
+            config.max_clients,
+            "status",
+            &mut watched,
+        )?;
+        let control_server: ControlServer = side_server(
+            node,
+            &name(&names.control)?,
+            config.max_clients,
+            "control",
+            &mut watched,
+        )?;
+        let peers = config.max_clients + 8;
+        let wake_server_service = watched.add(event_service(
+            node,
+            &name(&names.wake_server)?,
+            (peers, 4, peers),
+            "the wake-server event",
+        )?);
+        let wake_clients_service = watched.add(event_service(
+            node,
+            &name(&names.wake_clients)?,
+            (4, peers, peers),
+            "the wake-clients event",
+        )?);
+        let wake_clients = wake_clients_service
+            .notifier_builder()
+            .create()
+            .map_err(ipc("creating the wake-clients notifier"))?;
+        // the policy port last: a client that sees a server may rely on every side service
+        let server = policy_service
+            .server_builder()
+            .create()
+            .map_err(ipc("creating the policy server port"))?;
+        Ok(Ports {
+            policy_service,
+            server,
+            batch_server,
+            stream,
+            status_server,
+            control_server,
+            wake_server_service,
+            wake_clients_service,
+            wake_clients,
+            watched,
+        })
+    }
 }
 
 /// The server port of a side service (status, control): fixed-size request and response.

@@ -258,7 +258,10 @@ fn wait_for_clients(observer: &mut PolicyClient, n: u64) -> u64 {
 /// to it: a kill scenario's start.
 struct DoomedRig {
     env: IoxEnv,
-    _models: tempfile::TempDir,
+    service: String,
+    /// The current server's log file, in `log`.
+    server_log: String,
+    models: tempfile::TempDir,
     log: tempfile::TempDir,
     server: Proc,
     observer: PolicyClient,
@@ -293,7 +296,9 @@ impl DoomedRig {
         );
         DoomedRig {
             env,
-            _models: models,
+            service: service.into(),
+            server_log: "server.log".into(),
+            models,
             log,
             server,
             observer,
@@ -301,13 +306,60 @@ impl DoomedRig {
         }
     }
 
+    /// The current server's log (a restarted server's, after a restart).
     fn server_log(&self) -> String {
-        std::fs::read_to_string(self.log.path().join("server.log")).unwrap_or_default()
+        std::fs::read_to_string(self.log.path().join(&self.server_log)).unwrap_or_default()
+    }
+
+    /// Removes the doomed client's port tags, as a cleaner of that client does just before
+    /// it removes the ports.
+    fn remove_doomed_port_tags(&self) {
+        let config = srpo_wire::iceoryx_config(Some(&self.env.domain), Some(self.env.root()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let doomed_pid = self.doomed.child.id() as i32;
+        let node = srpo_wire::leftovers::nodes(&config)
+            .unwrap_or_else(|e| panic!("{e}"))
+            .into_iter()
+            .find(|n| creator_pid(n.id) == doomed_pid)
+            .unwrap_or_else(|| panic!("no node of the doomed client"));
+        let node_dir = node
+            .paths
+            .iter()
+            .find(|p| p.is_dir())
+            .unwrap_or_else(|| panic!("no directory in {node:?}"));
+        let tags: Vec<PathBuf> = std::fs::read_dir(node_dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.to_string_lossy().ends_with(".port_tag"))
+            .collect();
+        assert!(!tags.is_empty(), "no port tags in {node_dir:?}");
+        for t in &tags {
+            std::fs::remove_file(t).unwrap_or_else(|e| panic!("{t:?}: {e}"));
+        }
+    }
+
+    /// Starts a server again (after the last one was killed), logging after the last one's.
+    fn restart_server(&mut self) {
+        self.server = start_server(
+            &self.env,
+            self.models.path(),
+            &self.service,
+            "block",
+            &self.log.path().join("server-2.log"),
+        );
+        self.server_log = "server-2.log".into();
     }
 
     /// Kills the doomed client and waits for the server to count the observer alone.
     fn kill_and_expect_reclaimed(&mut self) {
         self.doomed.kill9();
+        self.expect_reclaimed();
+    }
+
+    /// Waits for the server to count the observer alone.
+    fn expect_reclaimed(&mut self) {
         let clients = wait_for_clients(&mut self.observer, 1);
         assert_eq!(
             clients,
@@ -321,8 +373,12 @@ impl DoomedRig {
     fn stop(mut self) {
         drop(self.observer);
         let stopped = self.server.terminate(HANG);
-        let log = std::fs::read_to_string(self.log.path().join("server.log")).unwrap_or_default();
-        assert!(stopped, "no clean exit on SIGTERM:\n{log}");
+        let log = std::fs::read_to_string(self.log.path().join(&self.server_log));
+        assert!(
+            stopped,
+            "no clean exit on SIGTERM:\n{}",
+            log.unwrap_or_default()
+        );
     }
 }
 
@@ -335,31 +391,22 @@ impl DoomedRig {
 #[test]
 fn a_dead_client_whose_port_tags_are_gone_is_still_cleaned_up() {
     let mut rig = DoomedRig::start("notag", "t/nt", 14, 15);
-    let config = srpo_wire::iceoryx_config(Some(&rig.env.domain), Some(rig.env.root()))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let doomed_pid = rig.doomed.child.id() as i32;
-    let node = srpo_wire::leftovers::nodes(&config)
-        .unwrap_or_else(|e| panic!("{e}"))
-        .into_iter()
-        .find(|n| creator_pid(n.id) == doomed_pid)
-        .unwrap_or_else(|| panic!("no node of the doomed client"));
-    let node_dir = node
-        .paths
-        .iter()
-        .find(|p| p.is_dir())
-        .unwrap_or_else(|| panic!("no directory in {node:?}"));
-    let tags: Vec<PathBuf> = std::fs::read_dir(node_dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.to_string_lossy().ends_with(".port_tag"))
-        .collect();
-    assert!(!tags.is_empty(), "no port tags in {node_dir:?}");
-    for t in &tags {
-        std::fs::remove_file(t).unwrap_or_else(|e| panic!("{t:?}: {e}"));
-    }
+    rig.remove_doomed_port_tags();
     rig.kill_and_expect_reclaimed();
+    rig.stop();
+}
+
+/// The same state after the cleaner that took the tags was the server, killed there: the next
+/// server's first cleanup has to put the tags back too. It ran before the services were open,
+/// when it could not know their ports, and the slot was lost for good.
+#[test]
+fn a_dead_client_whose_port_tags_a_killed_server_took_is_cleaned_up_by_the_next() {
+    let mut rig = DoomedRig::start("notag2", "t/nt2", 18, 19);
+    rig.server.kill9();
+    rig.remove_doomed_port_tags();
+    rig.doomed.kill9();
+    rig.restart_server();
+    rig.expect_reclaimed();
     rig.stop();
 }
 
