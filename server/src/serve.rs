@@ -500,37 +500,25 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
         services,
         stop.clone(),
     );
-    let Ports {
-        policy_service,
-        server,
-        batch_server,
-        stream,
-        status_server,
-        control_server,
-        wake_server_service,
-        wake_clients_service,
-        wake_clients,
-        ..
-    } = ports;
     let watcher = config
         .reload_poll
         .map(|poll| crate::reload::spawn(registry.clone(), poll, stop.clone()));
     let mut state = State {
         registry,
         answered_version: first_version,
-        control_server,
+        control_server: ports.control_server,
         stats: Stats::new(counters),
         obs_dim,
         act_dim,
         wait: config.wait,
-        policy_service,
-        server,
-        batch_server,
+        policy_service: ports.policy_service,
+        server: ports.server,
+        batch_server: ports.batch_server,
         actions: vec![0.0; MAX_BATCH * act_dim],
-        stream,
-        status_server,
-        wake_clients,
-        wake_clients_service,
+        stream: ports.stream,
+        status_server: ports.status_server,
+        wake_clients: ports.wake_clients,
+        wake_clients_service: ports.wake_clients_service,
         doorbells: DoorbellNames::new(&iox, &config.service),
         ringer: Ringer::new().map_err(|e| ServeError::Ipc(format!("creating the ringer: {e}")))?,
         request_gap: Duration::MAX,
@@ -545,7 +533,8 @@ pub fn run_until(config: &Config, stop: Arc<AtomicBool>) -> Result<(), ServeErro
     let result = match config.wait {
         WaitMode::Spin => spin_loop(&node, &mut state, &stop),
         WaitMode::Block => {
-            let listener = wake_server_service
+            let listener = ports
+                .wake_server_service
                 .listener_builder()
                 .create()
                 .map_err(ipc("creating the wake-server listener"))?;
