@@ -5,7 +5,7 @@ use srpo_infer::weights::LayerNormWeights;
 
 use rayon::prelude::*;
 
-use super::Param;
+use super::{Param, Params, with_own_grads};
 use crate::tensor::{BLOCK_COLS, Mat, col_blocks, col_blocks_mut, min_blocks};
 
 /// LayerNorm with affine weight and bias, PyTorch's eps 1e-5 by default.
@@ -113,12 +113,7 @@ impl LayerNorm {
     /// Accumulates dγ, dβ and returns dx; blocks of samples split over the rayon pool for
     /// large batches, their partial dγ, dβ added in block order.
     pub fn backward(&mut self, cache: &LayerNormCache, dy: &Mat) -> Mat {
-        // moved out for the call and back (an empty matrix allocates nothing)
-        let mut dgamma = std::mem::replace(&mut self.weight.grad, Mat::zeros(0, 0));
-        let mut dbeta = std::mem::replace(&mut self.bias.grad, Mat::zeros(0, 0));
-        let dx = self.backward_into(cache, dy, (&mut dgamma, &mut dbeta));
-        (self.weight.grad, self.bias.grad) = (dgamma, dbeta);
-        dx
+        with_own_grads(self, |ln, grads| ln.backward_into(cache, dy, grads.pair(0)))
     }
 
     /// [`LayerNorm::backward`] with dγ and dβ accumulated into buffers kept apart from the
@@ -180,5 +175,15 @@ impl LayerNorm {
     /// γ then β.
     pub fn params(&self) -> [&Param; 2] {
         [&self.weight, &self.bias]
+    }
+}
+
+impl Params for LayerNorm {
+    fn params(&self) -> Vec<&Param> {
+        LayerNorm::params(self).into()
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut Param> {
+        LayerNorm::params_mut(self).into()
     }
 }

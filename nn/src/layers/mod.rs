@@ -65,10 +65,17 @@ pub fn in_two_parts<N: Params, R>(
 ) -> R {
     let spare = spare.get_or_insert_with(|| Grads::zeros_like(&net.params()));
     spare.zero();
-    let mut own = Grads::take(net.params_mut());
-    let out = run(net, &mut own, spare);
-    own.restore(net.params_mut());
+    let out = with_own_grads(net, |net, own| run(net, own, spare));
     spare.add_to(net.params_mut());
+    out
+}
+
+/// `run(net, own)` with the network's own gradients moved out into `own` for the call (so that
+/// a `backward_into` on the shared network can accumulate into them), put back after.
+pub fn with_own_grads<N: Params, R>(net: &mut N, run: impl FnOnce(&N, &mut Grads) -> R) -> R {
+    let mut own = Grads::take(net.params_mut());
+    let out = run(net, &mut own);
+    own.restore(net.params_mut());
     out
 }
 
@@ -92,7 +99,7 @@ impl Grads {
 
     /// The gradients of `params`, moved out (each left an empty matrix, which allocates
     /// nothing) until [`Grads::restore`] puts them back.
-    pub fn take(params: Vec<&mut Param>) -> Self {
+    fn take(params: Vec<&mut Param>) -> Self {
         Grads(
             params
                 .into_iter()
@@ -105,7 +112,7 @@ impl Grads {
     ///
     /// # Panics
     /// If `params` are not the ones taken from (a programming error).
-    pub fn restore(self, params: Vec<&mut Param>) {
+    fn restore(self, params: Vec<&mut Param>) {
         assert_eq!(
             self.0.len(),
             params.len(),

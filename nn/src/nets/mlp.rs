@@ -8,7 +8,7 @@ use srpo_infer::weights::MlpWeights;
 use srpo_model_format::{Activation, PolicyWeights, Tensor};
 
 use super::LoadError;
-use crate::layers::{Grads, Linear, Param, Params, activation_backward};
+use crate::layers::{Grads, Linear, Param, Params, activation_backward, with_own_grads};
 use crate::rng::Rng;
 use crate::tensor::Mat;
 
@@ -90,10 +90,9 @@ impl Mlp {
     /// Accumulates parameter gradients for d loss / d output = `dy`; returns d loss / d input
     /// when `need_dx`.
     pub fn backward(&mut self, tape: &MlpTape, dy: &Mat, need_dx: bool) -> Option<Mat> {
-        let mut grads = Grads::take(self.params_mut());
-        let dx = self.backward_into(tape, dy, need_dx, &mut grads);
-        grads.restore(self.params_mut());
-        dx
+        with_own_grads(self, |net, grads| {
+            net.backward_into(tape, dy, need_dx, grads)
+        })
     }
 
     /// [`Mlp::backward`] into gradient buffers shaped like [`Mlp::params`] and kept apart from

@@ -14,7 +14,7 @@ use srpo_infer::weights::{BlockWeights, ScoreNetWeights};
 use super::LoadError;
 use crate::layers::{
     Dropout, GaussianFourier, Grads, LayerNorm, LayerNormCache, Linear, Param, Params,
-    activation_backward, activation_forward, activation_in_place,
+    activation_backward, activation_forward, activation_in_place, with_own_grads,
 };
 use crate::rng::Rng;
 use crate::tensor::{BLOCK_COLS, Mat, vstack};
@@ -237,9 +237,7 @@ impl ScoreNet {
 
     /// Accumulates every parameter gradient for d loss / d ε̂ = `dy`.
     pub fn backward(&mut self, tape: &ScoreNetTape, dy: &Mat) {
-        let mut grads = Grads::take(self.params_mut());
-        self.backward_into(tape, dy, &mut grads);
-        grads.restore(self.params_mut());
+        with_own_grads(self, |net, grads| net.backward_into(tape, dy, grads));
     }
 
     /// [`ScoreNet::backward`] into gradient buffers shaped like [`ScoreNet::params`] and kept

@@ -6,7 +6,7 @@
 //! publishes (`srpo-train --behavior-ema`); upstream publishes the last iterate.
 
 use srpo_model_format::BehaviorSpec;
-use srpo_nn::layers::{Grads, in_two_parts};
+use srpo_nn::layers::{Grads, in_two_parts, with_own_grads};
 use srpo_nn::nets::{Masks, ScoreNet};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
@@ -70,10 +70,7 @@ pub fn train_loss(
         };
     let cut = half_cut(n);
     let sum = if cut == n {
-        let mut own = Grads::take(net.params_mut());
-        let sum = part(net, &mut own, (&x_t, t, s, z), 0);
-        own.restore(net.params_mut());
-        sum
+        with_own_grads(net, |net, own| part(net, own, (&x_t, t, s, z), 0))
     } else {
         let ((x_a, x_b), (s_a, s_b), (z_a, z_b)) = (
             split_cols(&x_t, cut),
@@ -205,8 +202,8 @@ mod tests {
 
     /// [`train_loss`] on two halves against the whole batch in one pass: the same loss and
     /// gradients to f32 rounding (so the same dropout masks), also at a second step after the
-    /// weights moved (the kept second half's gradients start from zero again), and the same bits on 1 and 3
-    /// threads.
+    /// weights moved (the kept second half's gradients start from zero again), and the same
+    /// bits on 1 and 3 threads.
     #[test]
     fn halves_train_like_the_whole_batch() {
         let spec = BehaviorSpec {

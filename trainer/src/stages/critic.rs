@@ -3,7 +3,7 @@
 //! the Polyak target.
 
 use srpo_model_format::CriticSpec;
-use srpo_nn::layers::{Grads, in_two_parts};
+use srpo_nn::layers::{Grads, in_two_parts, with_own_grads};
 use srpo_nn::nets::{IqlCritic, Mlp};
 use srpo_nn::optim::Adam;
 use srpo_nn::rng::Rng;
@@ -53,9 +53,9 @@ pub fn v_loss(critic: &mut IqlCritic, s: &Mat, a: &Mat, tau: f32) -> f32 {
 
 /// Expectile regression of `v(s)` on `target`; accumulates `v`'s gradients, returns the loss.
 fn expectile_grad(v: &mut Mlp, s: &Mat, target: &Mat, tau: f32) -> f32 {
-    let mut grads = Grads::take(v.params_mut());
-    let sum = expectile_sum(v, &mut grads, s, target, tau, s.ncols());
-    grads.restore(v.params_mut());
+    let sum = with_own_grads(v, |v, grads| {
+        expectile_sum(v, grads, s, target, tau, s.ncols())
+    });
     (sum / s.ncols() as f64) as f32
 }
 
