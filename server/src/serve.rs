@@ -8,6 +8,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::request_response::Builder as RequestResponseBuilder;
 use iceoryx2::waitset::WaitSetRunResult;
 use srpo_wire::{
     BatchHeader, BatchResponseHeader, ControlOp, ControlRequest, ControlResponse, ControlStatus,
@@ -596,16 +597,12 @@ impl Ports {
         };
         let attrs = policy_attributes(obs_dim, act_dim).map_err(ServeError::Config)?;
         let policy_service = watched.add(
-            node.service_builder(&name(&names.policy)?)
-            .request_response::<[f32], PolicyResponse>()
-            .request_user_header::<RequestHeader>()
-            .max_clients(config.max_clients)
-            .max_servers(2)
-            .max_nodes(config.max_clients + 8)
-            .max_active_requests_per_client(2)
-            .max_loaned_requests(2)
-            .max_response_buffer_size(2)
-            .enable_fire_and_forget_requests(false)
+            one_in_flight(
+                node.service_builder(&name(&names.policy)?)
+                    .request_response::<[f32], PolicyResponse>()
+                    .request_user_header::<RequestHeader>(),
+                config.max_clients,
+            )
             .open_or_create_with_attributes(&attrs)
             .map_err(|e| {
                 ServeError::Ipc(format!(
@@ -615,19 +612,15 @@ impl Ports {
             })?,
         );
         let batch_service = watched.add(
-            node.service_builder(&name(&names.batch)?)
-                .request_response::<[f32], [f32]>()
-                .request_user_header::<BatchHeader>()
-                .response_user_header::<BatchResponseHeader>()
-                .max_clients(config.max_clients)
-                .max_servers(2)
-                .max_nodes(config.max_clients + 8)
-                .max_active_requests_per_client(2)
-                .max_loaned_requests(2)
-                .max_response_buffer_size(2)
-                .enable_fire_and_forget_requests(false)
-                .open_or_create_with_attributes(&attrs)
-                .map_err(ipc("opening the batch service"))?,
+            one_in_flight(
+                node.service_builder(&name(&names.batch)?)
+                    .request_response::<[f32], [f32]>()
+                    .request_user_header::<BatchHeader>()
+                    .response_user_header::<BatchResponseHeader>(),
+                config.max_clients,
+            )
+            .open_or_create_with_attributes(&attrs)
+            .map_err(ipc("opening the batch service"))?,
         );
         let batch_server = batch_service
             .server_builder()
@@ -663,7 +656,7 @@ impl Ports {
             "control",
             &mut watched,
         )?;
-        let peers = config.max_clients + 8;
+        let peers = max_nodes(config.max_clients);
         let wake_server_service = watched.add(event_service(
             node,
             &name(&names.wake_server)?,
@@ -700,6 +693,50 @@ impl Ports {
     }
 }
 
+/// Nodes a service of ours has room for: one per client, and eight for servers (a new one
+/// beside a dead predecessor), observers and tools.
+fn max_nodes(max_clients: usize) -> usize {
+    max_clients + 8
+}
+
+/// The room every request-response service of ours has: `max_clients` clients, two servers
+/// (a dead predecessor's port does not keep a new server out) and [`max_nodes`] nodes.
+fn with_room<Req, ReqH, Resp, RespH>(
+    builder: RequestResponseBuilder<Req, ReqH, Resp, RespH, ipc::Service>,
+    max_clients: usize,
+) -> RequestResponseBuilder<Req, ReqH, Resp, RespH, ipc::Service>
+where
+    Req: std::fmt::Debug + IceoryxSend + ?Sized,
+    ReqH: std::fmt::Debug + ZeroCopySend,
+    Resp: std::fmt::Debug + IceoryxSend + ?Sized,
+    RespH: std::fmt::Debug + ZeroCopySend,
+{
+    builder
+        .max_clients(max_clients)
+        .max_servers(2)
+        .max_nodes(max_nodes(max_clients))
+}
+
+/// [`with_room`] for the policy and batch services, with their queues: two active and two
+/// loaned requests per client, two buffered responses, and no fire-and-forget requests (a
+/// client always waits for its answer).
+fn one_in_flight<Req, ReqH, Resp, RespH>(
+    builder: RequestResponseBuilder<Req, ReqH, Resp, RespH, ipc::Service>,
+    max_clients: usize,
+) -> RequestResponseBuilder<Req, ReqH, Resp, RespH, ipc::Service>
+where
+    Req: std::fmt::Debug + IceoryxSend + ?Sized,
+    ReqH: std::fmt::Debug + ZeroCopySend,
+    Resp: std::fmt::Debug + IceoryxSend + ?Sized,
+    RespH: std::fmt::Debug + ZeroCopySend,
+{
+    with_room(builder, max_clients)
+        .max_active_requests_per_client(2)
+        .max_loaned_requests(2)
+        .max_response_buffer_size(2)
+        .enable_fire_and_forget_requests(false)
+}
+
 /// The server port of a side service (status, control): fixed-size request and response.
 fn side_server<Req, Resp>(
     node: &Node<ipc::Service>,
@@ -712,14 +749,12 @@ where
     Req: std::fmt::Debug + ZeroCopySend + Copy + 'static,
     Resp: std::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
-    let service = node
-        .service_builder(name)
-        .request_response::<Req, Resp>()
-        .max_clients(max_clients)
-        .max_servers(2)
-        .max_nodes(max_clients + 8)
-        .open_or_create()
-        .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?;
+    let service = with_room(
+        node.service_builder(name).request_response::<Req, Resp>(),
+        max_clients,
+    )
+    .open_or_create()
+    .map_err(|e| ServeError::Ipc(format!("opening the {what} service: {e:?}")))?;
     watched
         .add(service)
         .server_builder()
