@@ -63,8 +63,14 @@ pub fn in_two_parts<N: Params, R>(
     spare: &mut Option<Grads>,
     run: impl FnOnce(&N, &mut Grads, &mut Grads) -> R,
 ) -> R {
-    let spare = spare.get_or_insert_with(|| Grads::zeros_like(&net.params()));
-    spare.zero();
+    // a kept buffer is cleared; a new one is zero already
+    let spare = match spare {
+        Some(kept) => {
+            kept.zero();
+            kept
+        }
+        None => spare.insert(Grads::zeros_like(&net.params())),
+    };
     let out = with_own_grads(net, |net, own| run(net, own, spare));
     spare.add_to(net.params_mut());
     out
